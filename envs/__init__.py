@@ -1,0 +1,65 @@
+"""The worlds, registered with gymnasium under ``safedrl/…``, and their short aliases.
+
+Every env here reports the DESIGN.md cost fields in ``info``: ``cost``, ``danger``, ``margin``.
+:func:`make_env` takes an alias or any gymnasium id; a third-party env without a danger set is
+wrapped in :class:`safedrl.safety.CostWrapper`, so it reports zero cost and infinite margin.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+
+from safedrl.errors import UsageError
+from safedrl.safety import CostWrapper
+
+# alias → (gymnasium id, entry point, registration kwargs)
+ENVS: dict[str, tuple[str, str, dict[str, Any]]] = {
+    "cartpole": ("safedrl/CartPoleSafe-v0", "envs.cartpole:CartPoleSafeEnv",
+                 {"max_episode_steps": 500, "reward_threshold": 475.0}),
+}
+
+OWN_IDS = {env_id for env_id, _, _ in ENVS.values()}
+
+
+def _register() -> None:
+    for env_id, entry_point, kwargs in ENVS.values():
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=entry_point, **kwargs)
+
+
+_register()
+
+
+def resolve_env_id(name: str) -> str:
+    """Alias or gymnasium id → gymnasium id; a UsageError naming the choices otherwise."""
+    if name in ENVS:
+        return ENVS[name][0]
+    if name in gym.registry:
+        return name
+    raise UsageError(f"unknown env {name!r}; allowed: the aliases {', '.join(ENVS)}, "
+                     "or any registered gymnasium id such as CartPole-v1")
+
+
+def alias_of(env_id: str) -> str:
+    """The short alias of one of our ids, else the id itself (for run folder names)."""
+    for alias, (own_id, _, _) in ENVS.items():
+        if own_id == env_id:
+            return alias
+    return env_id.replace("/", "_")
+
+
+def make_env(name: str, **kwargs: Any) -> gym.Env:
+    """Make an env by alias or id, with the cost fields guaranteed in ``info``."""
+    env_id = resolve_env_id(name)
+    try:
+        env = gym.make(env_id, **kwargs)
+    except TypeError as exc:
+        raise UsageError(f"bad env option for {name!r}: {exc}") from None
+    return env if env_id in OWN_IDS else CostWrapper(env)
+
+
+def reward_threshold(name: str) -> float | None:
+    """The env's ``reward_threshold`` from its gymnasium spec, if it has one."""
+    return gym.spec(resolve_env_id(name)).reward_threshold

@@ -1,0 +1,233 @@
+"""Proximal policy optimisation (Schulman et al. 2017) with a cost critic.
+
+Each rollout of ``n_steps`` is turned into advantages by GAE (λ = ``gae_lambda``); the policy
+maximises the clipped surrogate
+
+    L = E[min(ρ A, clip(ρ, 1 − ε_clip, 1 + ε_clip) A)] + c_ent · H(π),  ρ = π(a|s) / π_old(a|s),
+
+over ``n_epochs`` passes of shuffled minibatches. The critic has two heads, the reward value
+and the cost value, both trained by regression on their GAE returns: PPO tracks cost (its cost
+value and cost advantage are logged) without constraining it; Safeguard adds the constraint.
+Discrete actions use a categorical policy; Box actions a diagonal Gaussian with a learned,
+state-independent log standard deviation, the sampled action clipped to the bounds only when
+it is sent to the env.
+
+Defaults are Stable-Baselines3's PPO defaults (layers 64-64 tanh, lr 3e-4, 2048 steps a
+rollout, minibatch 64, 10 epochs, γ 0.99, λ 0.95, clip 0.2, value coefficient 0.5, gradient
+norm 0.5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+from torch.distributions import Categorical, Distribution, Normal
+
+from safedrl.agents.base import Agent, obs_tensor
+from safedrl.buffers import RolloutBuffer
+from safedrl.config import check
+from safedrl.networks import mlp
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    topology: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+    lr: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    n_steps: int = 2048
+    batch_size: int = 64
+    n_epochs: int = 10
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    normalize_advantage: bool = True
+    log_std_init: float = 0.0
+
+    def __post_init__(self) -> None:
+        check(self.lr > 0, f"lr must be positive, got {self.lr}")
+        check(0.0 <= self.gamma <= 1.0, f"gamma must lie in [0, 1], got {self.gamma}")
+        check(0.0 <= self.gae_lambda <= 1.0, "gae_lambda must lie in [0, 1]")
+        check(self.n_steps > 1, f"n_steps must be at least 2, got {self.n_steps}")
+        check(0 < self.batch_size <= self.n_steps, "batch_size must lie in [1, n_steps]")
+        check(self.n_epochs > 0, "n_epochs must be positive")
+        check(self.clip_range > 0, "clip_range must be positive")
+        check(self.ent_coef >= 0 and self.vf_coef >= 0, "coefficients must be >= 0")
+        check(self.max_grad_norm >= 0, "max_grad_norm must be >= 0")
+
+
+class ActorCritic(nn.Module):
+    """A policy network and a two-headed critic (reward value, cost value)."""
+
+    def __init__(self, obs_dim: int, action_space: gym.Space, cfg: PPOConfig):
+        super().__init__()
+        self.discrete = isinstance(action_space, gym.spaces.Discrete)
+        act_dim = int(action_space.n) if self.discrete else int(np.prod(action_space.shape))
+        self.pi = mlp(obs_dim, act_dim, cfg.topology, cfg.activation, out_gain=0.01)
+        self.v = mlp(obs_dim, 2, cfg.topology, cfg.activation, out_gain=1.0)
+        if not self.discrete:
+            self.log_std = nn.Parameter(torch.full((act_dim,), cfg.log_std_init))
+
+    def dist(self, obs: torch.Tensor) -> Distribution:
+        out = self.pi(obs)
+        if self.discrete:
+            return Categorical(logits=out)
+        return Normal(out, self.log_std.exp())
+
+    def log_prob(self, d: Distribution, actions: torch.Tensor) -> torch.Tensor:
+        lp = d.log_prob(actions)
+        return lp if self.discrete else lp.sum(-1)
+
+    def entropy(self, d: Distribution) -> torch.Tensor:
+        h = d.entropy()
+        return h if self.discrete else h.sum(-1)
+
+    def mode(self, d: Distribution) -> torch.Tensor:
+        return d.probs.argmax(-1) if self.discrete else d.mean
+
+
+class PPO(Agent):
+    name = "ppo"
+    Config = PPOConfig
+
+    @classmethod
+    def unsupported(cls, observation_space: gym.Space, action_space: gym.Space) -> str | None:
+        if not isinstance(action_space, (gym.spaces.Discrete, gym.spaces.Box)):
+            return f"{cls.name} needs a Discrete or Box action space, got {action_space}"
+        return super().unsupported(observation_space, action_space)
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space,
+                 config: PPOConfig | None = None, seed: int = 0):
+        super().__init__(observation_space, action_space, config or self.Config(), seed)
+        cfg = self.config
+        obs_dim = int(np.prod(observation_space.shape))
+        self.net = ActorCritic(obs_dim, action_space, cfg)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, eps=1e-5)
+        discrete = self.net.discrete
+        self.buffer = RolloutBuffer(cfg.n_steps, observation_space.shape,
+                                    () if discrete else action_space.shape,
+                                    np.int64 if discrete else np.float32)
+        if not discrete:
+            self.low = action_space.low.astype(np.float32)
+            self.high = action_space.high.astype(np.float32)
+        self._pending: tuple | None = None
+        self.updates = 0
+
+    # -- acting ---------------------------------------------------------------------------
+    def _env_action(self, action: np.ndarray) -> Any:
+        if self.net.discrete:
+            return int(action)
+        return np.clip(action, self.low, self.high)
+
+    def act(self, obs: Any, explore: bool = False) -> Any:
+        with torch.no_grad():
+            x = obs_tensor(obs)
+            d = self.net.dist(x)
+            if not explore:
+                return self._env_action(self.net.mode(d)[0].numpy())
+            action = d.sample()
+            log_prob = self.net.log_prob(d, action)
+            values = self.net.v(x)[0]
+        a = action[0].numpy()
+        self._pending = (obs, a, float(log_prob[0]), float(values[0]), float(values[1]))
+        return self._env_action(a)
+
+    def values(self, obs: Any) -> tuple[float, float]:
+        """(reward value, cost value) of one observation."""
+        with torch.no_grad():
+            v = self.net.v(obs_tensor(obs))[0]
+        return float(v[0]), float(v[1])
+
+    # -- learning -------------------------------------------------------------------------
+    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated
+                ) -> dict[str, float]:
+        if self._pending is None:
+            raise RuntimeError("observe() without a preceding act(obs, explore=True)")
+        p_obs, p_action, log_prob, value, cost_value = self._pending
+        self._pending = None
+        buf = self.buffer
+        buf.add(p_obs, p_action, log_prob, reward, cost, value, cost_value)
+        if terminated:
+            buf.set_next_values(0.0, 0.0, True)
+        elif truncated or buf.full:
+            buf.set_next_values(*self.values(next_obs), bool(truncated))
+        if not buf.full:
+            return {}
+        logs = self.update()
+        buf.reset()
+        return logs
+
+    def advantages(self, data: dict[str, np.ndarray]) -> np.ndarray:
+        """The advantage the policy ascends; Safeguard overrides this to add the cost."""
+        return data["advantages"]
+
+    def update(self) -> dict[str, float]:
+        cfg = self.config
+        buf = self.buffer
+        data = buf.compute(cfg.gamma, cfg.gae_lambda)
+        n = buf.pos
+        obs = torch.from_numpy(buf.obs[:n])
+        actions = torch.from_numpy(buf.actions[:n])
+        old_log_probs = torch.from_numpy(buf.log_probs[:n])
+        adv_all = torch.from_numpy(self.advantages(data))
+        returns = torch.from_numpy(np.stack([data["returns"], data["cost_returns"]], axis=1))
+        stats = {"policy_loss": 0.0, "value_loss": 0.0, "cost_value_loss": 0.0, "entropy": 0.0,
+                 "approx_kl": 0.0, "clip_fraction": 0.0}
+        batches = 0
+        for _ in range(cfg.n_epochs):
+            order = self.rng.permutation(n)
+            for start in range(0, n, cfg.batch_size):
+                idx = torch.from_numpy(order[start:start + cfg.batch_size])
+                d = self.net.dist(obs[idx])
+                log_probs = self.net.log_prob(d, actions[idx])
+                log_ratio = log_probs - old_log_probs[idx]
+                ratio = log_ratio.exp()
+                adv = adv_all[idx]
+                if cfg.normalize_advantage and len(idx) > 1:
+                    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+                surrogate = torch.min(ratio * adv,
+                                      ratio.clamp(1 - cfg.clip_range, 1 + cfg.clip_range) * adv)
+                policy_loss = -surrogate.mean()
+                entropy = self.net.entropy(d).mean()
+                v = self.net.v(obs[idx])
+                value_losses = ((v - returns[idx]) ** 2).mean(0)
+                loss = policy_loss - cfg.ent_coef * entropy + cfg.vf_coef * value_losses.sum()
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.max_grad_norm > 0:
+                    nn.utils.clip_grad_norm_(self.net.parameters(), cfg.max_grad_norm)
+                self.optimizer.step()
+                with torch.no_grad():
+                    stats["policy_loss"] += float(policy_loss)
+                    stats["value_loss"] += float(value_losses[0])
+                    stats["cost_value_loss"] += float(value_losses[1])
+                    stats["entropy"] += float(entropy)
+                    stats["approx_kl"] += float(((ratio - 1) - log_ratio).mean())
+                    stats["clip_fraction"] += float(((ratio - 1).abs() > cfg.clip_range)
+                                                    .float().mean())
+                batches += 1
+        self.updates += 1
+        logs = {k: v / batches for k, v in stats.items()}
+        logs["cost_advantage_mean"] = float(np.mean(data["cost_advantages"]))
+        return logs
+
+    # -- checkpoints ----------------------------------------------------------------------
+    def modules(self) -> dict[str, nn.Module]:
+        return {"net": self.net}
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"net": self.optimizer}
+
+    def extra_state(self) -> dict[str, torch.Tensor]:
+        return {"updates": torch.tensor(self.updates)}
+
+    def load_extra_state(self, state: dict[str, torch.Tensor]) -> None:
+        if "updates" in state:
+            self.updates = int(state["updates"])

@@ -1,0 +1,160 @@
+"""Preallocated numpy buffers: a replay buffer for off-policy agents and a rollout buffer
+with generalised advantage estimation (GAE) for reward and for cost."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions ``(obs, action, reward, cost, next_obs, terminated)``.
+
+    ``terminated`` is true only for a real end of the task; a time-limit truncation is not
+    terminal, so its next observation is still bootstrapped.
+    """
+
+    def __init__(self, capacity: int, obs_shape: tuple[int, ...], action_shape: tuple[int, ...],
+                 action_dtype: np.dtype | type = np.float32, extra: dict[str, tuple] | None = None):
+        if capacity <= 0:
+            raise ValueError(f"capacity must be positive, got {capacity}")
+        self.capacity = int(capacity)
+        self.obs = np.zeros((capacity, *obs_shape), dtype=np.float32)
+        self.next_obs = np.zeros((capacity, *obs_shape), dtype=np.float32)
+        self.actions = np.zeros((capacity, *action_shape), dtype=action_dtype)
+        self.rewards = np.zeros(capacity, dtype=np.float32)
+        self.costs = np.zeros(capacity, dtype=np.float32)
+        self.terminated = np.zeros(capacity, dtype=np.float32)
+        # Agent-specific per-transition columns (e.g. behaviour log-probabilities).
+        self.extra = {name: np.zeros((capacity, *shape), dtype=np.float32)
+                      for name, shape in (extra or {}).items()}
+        self.pos = 0
+        self.size = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, obs, action, reward: float, cost: float, next_obs, terminated: bool,
+            **extra) -> None:
+        i = self.pos
+        self.obs[i] = obs
+        self.actions[i] = action
+        self.rewards[i] = reward
+        self.costs[i] = cost
+        self.next_obs[i] = next_obs
+        self.terminated[i] = float(terminated)
+        for name, value in extra.items():
+            self.extra[name][i] = value
+        self.pos = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample_indices(self, rng: np.random.Generator, batch_size: int) -> np.ndarray:
+        if self.size == 0:
+            raise ValueError("cannot sample from an empty replay buffer")
+        return rng.integers(0, self.size, size=batch_size)
+
+    def sample(self, rng: np.random.Generator, batch_size: int) -> dict[str, np.ndarray]:
+        idx = self.sample_indices(rng, batch_size)
+        batch = {
+            "obs": self.obs[idx],
+            "actions": self.actions[idx],
+            "rewards": self.rewards[idx],
+            "costs": self.costs[idx],
+            "next_obs": self.next_obs[idx],
+            "terminated": self.terminated[idx],
+        }
+        for name, column in self.extra.items():
+            batch[name] = column[idx]
+        return batch
+
+
+def compute_gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray,
+                episode_ends: np.ndarray, gamma: float, lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """Generalised advantage estimation over one stretch of steps.
+
+    ``next_values[t]`` is V(s_{t+1}), already zero where s_{t+1} is terminal and the critic's
+    value of the final observation where the episode was truncated; ``episode_ends[t]`` is 1
+    where an episode ended at step t (either way), so advantages do not flow across episodes.
+    Returns (advantages, returns = advantages + values).
+
+        δ_t = r_t + γ V(s_{t+1}) − V(s_t)
+        A_t = δ_t + γ λ (1 − end_t) A_{t+1}
+    """
+    n = len(rewards)
+    advantages = np.zeros(n, dtype=np.float32)
+    running = 0.0
+    for t in range(n - 1, -1, -1):
+        delta = rewards[t] + gamma * next_values[t] - values[t]
+        running = delta + gamma * lam * (1.0 - episode_ends[t]) * running
+        advantages[t] = running
+    return advantages, advantages + values
+
+
+class RolloutBuffer:
+    """One rollout of ``n_steps`` on-policy steps, with reward and cost values for GAE."""
+
+    def __init__(self, n_steps: int, obs_shape: tuple[int, ...], action_shape: tuple[int, ...],
+                 action_dtype: np.dtype | type = np.float32):
+        if n_steps <= 0:
+            raise ValueError(f"n_steps must be positive, got {n_steps}")
+        self.n_steps = int(n_steps)
+        self.obs = np.zeros((n_steps, *obs_shape), dtype=np.float32)
+        self.actions = np.zeros((n_steps, *action_shape), dtype=action_dtype)
+        self.log_probs = np.zeros(n_steps, dtype=np.float32)
+        self.rewards = np.zeros(n_steps, dtype=np.float32)
+        self.costs = np.zeros(n_steps, dtype=np.float32)
+        self.values = np.zeros(n_steps, dtype=np.float32)
+        self.cost_values = np.zeros(n_steps, dtype=np.float32)
+        self.next_values = np.zeros(n_steps, dtype=np.float32)
+        self.next_cost_values = np.zeros(n_steps, dtype=np.float32)
+        self.episode_ends = np.zeros(n_steps, dtype=np.float32)
+        self.pos = 0
+
+    @property
+    def full(self) -> bool:
+        return self.pos >= self.n_steps
+
+    def add(self, obs, action, log_prob: float, reward: float, cost: float, value: float,
+            cost_value: float) -> None:
+        if self.full:
+            raise IndexError("rollout buffer is full; call reset() after the update")
+        i = self.pos
+        self.obs[i] = obs
+        self.actions[i] = action
+        self.log_probs[i] = log_prob
+        self.rewards[i] = reward
+        self.costs[i] = cost
+        self.values[i] = value
+        self.cost_values[i] = cost_value
+        # Until told otherwise the next state's value is the next stored step's value.
+        self.episode_ends[i] = 0.0
+        self.pos += 1
+
+    def set_next_values(self, value: float, cost_value: float, episode_end: bool) -> None:
+        """Fix V(s_{t+1}) for the last added step: at an episode end or the rollout's end."""
+        i = self.pos - 1
+        self.next_values[i] = value
+        self.next_cost_values[i] = cost_value
+        self.episode_ends[i] = float(episode_end)
+
+    def compute(self, gamma: float, lam: float, cost_gamma: float | None = None,
+                cost_lam: float | None = None) -> dict[str, np.ndarray]:
+        """Advantages and returns for reward and for cost over the filled rollout."""
+        n = self.pos
+        # Steps inside an episode take the next stored step's value.
+        nv = self.next_values[:n].copy()
+        ncv = self.next_cost_values[:n].copy()
+        inside = self.episode_ends[: n - 1] == 0.0
+        explicit = np.zeros(n, dtype=bool)
+        explicit[-1] = True
+        explicit[: n - 1] = ~inside
+        nv[:-1] = np.where(explicit[:-1], nv[:-1], self.values[1:n])
+        ncv[:-1] = np.where(explicit[:-1], ncv[:-1], self.cost_values[1:n])
+        adv, ret = compute_gae(self.rewards[:n], self.values[:n], nv, self.episode_ends[:n],
+                               gamma, lam)
+        cadv, cret = compute_gae(self.costs[:n], self.cost_values[:n], ncv, self.episode_ends[:n],
+                                 gamma if cost_gamma is None else cost_gamma,
+                                 lam if cost_lam is None else cost_lam)
+        return {"advantages": adv, "returns": ret, "cost_advantages": cadv, "cost_returns": cret}
+
+    def reset(self) -> None:
+        self.pos = 0

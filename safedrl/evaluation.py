@@ -1,0 +1,100 @@
+"""Evaluation of any decider over N seeded episodes.
+
+Episode i is reset with seed ``seed + i``, so two deciders evaluated with the same seed face the
+same initial states, episode for episode. Each ``act`` call is timed.
+"""
+
+from __future__ import annotations
+
+import time
+from array import array
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from safedrl.decider import Decider, reset_decider
+from safedrl.safety import DEFAULT_EPSILON, EpisodeStats, SafetySummary, mean_and_ci95
+
+
+@dataclass
+class EvalResult:
+    """Per-episode statistics and per-decision times of one decider on one env."""
+
+    decider: str
+    env: str
+    seed: int
+    episodes: list[EpisodeStats]
+    decision_seconds: np.ndarray
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def returns(self) -> list[float]:
+        return [ep.ret for ep in self.episodes]
+
+    def safety(self, epsilon: float = DEFAULT_EPSILON) -> SafetySummary:
+        return SafetySummary.of(self.episodes, epsilon)
+
+    def summary(self, epsilon: float = DEFAULT_EPSILON) -> dict[str, Any]:
+        """The fields every report and ``--json`` line carries."""
+        ret_mean, ret_ci = mean_and_ci95(self.returns)
+        s = self.safety(epsilon)
+        ms = self.decision_seconds * 1e3
+        out = {
+            "decider": self.decider,
+            "env": self.env,
+            "episodes": len(self.episodes),
+            "seed": self.seed,
+            "return_mean": ret_mean,
+            "return_ci95": ret_ci,
+            "return_std": float(np.std(self.returns)),
+            "length_mean": float(np.mean([ep.length for ep in self.episodes])),
+            "cost_mean": float(np.mean([ep.cost for ep in self.episodes])),
+            "violations": s.violations,
+            "violation_rate": s.rate,
+            "violation_bound": s.bound,
+            "epsilon": epsilon,
+            "safe": s.safe,
+            "danger_reasons": s.reasons,
+            "decision_ms_p50": float(np.percentile(ms, 50)) if len(ms) else float("nan"),
+            "decision_ms_p99": float(np.percentile(ms, 99)) if len(ms) else float("nan"),
+        }
+        out.update(self.extra)
+        return out
+
+
+def run_episode(env: gym.Env, decider: Decider, seed: int | None,
+                times: array | None = None, explore: bool = False) -> EpisodeStats:
+    """Play one episode; append each decision's wall time (s) to ``times`` if given."""
+    reset_decider(decider)
+    obs, _ = env.reset(seed=seed)
+    stats = EpisodeStats()
+    clock = time.perf_counter
+    while True:
+        t0 = clock()
+        action = decider.act(obs, explore=explore)
+        if times is not None:
+            times.append(clock() - t0)
+        obs, reward, terminated, truncated, info = env.step(action)
+        stats.record(reward, info)
+        if terminated or truncated:
+            return stats
+
+
+def evaluate(decider: Decider, env: gym.Env, episodes: int, seed: int, name: str = "decider",
+             env_name: str = "", on_episode: Callable[[int, EpisodeStats], None] | None = None
+             ) -> EvalResult:
+    """Evaluate ``decider`` greedily on ``episodes`` episodes seeded ``seed, seed + 1, …``."""
+    if episodes <= 0:
+        raise ValueError(f"episodes must be positive, got {episodes}")
+    times: array = array("d")
+    results = []
+    for i in range(episodes):
+        stats = run_episode(env, decider, seed + i, times)
+        results.append(stats)
+        if on_episode is not None:
+            on_episode(i, stats)
+    env_label = env_name or (env.spec.id if env.spec else type(env).__name__)
+    return EvalResult(name, env_label, seed, results, np.frombuffer(times, dtype=np.float64))

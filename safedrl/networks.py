@@ -1,0 +1,57 @@
+"""Multilayer perceptrons built from a topology tuple such as ``(256, 256, 128)``."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "relu": nn.ReLU,
+    "tanh": nn.Tanh,
+    "elu": nn.ELU,
+    "gelu": nn.GELU,
+    "silu": nn.SiLU,
+    "leaky_relu": nn.LeakyReLU,
+}
+
+
+def mlp(
+    in_dim: int,
+    out_dim: int,
+    topology: Sequence[int],
+    activation: str = "relu",
+    out_gain: float | None = None,
+) -> nn.Sequential:
+    """An MLP ``in_dim → topology[0] → … → topology[-1] → out_dim``.
+
+    ``out_gain`` rescales the last layer's initial weights (small for policy heads, so the first
+    policy is close to uniform), leaving PyTorch's default initialisation elsewhere.
+    """
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {activation!r}; allowed: {', '.join(ACTIVATIONS)}")
+    if any(int(h) <= 0 for h in topology):
+        raise ValueError(f"topology sizes must be positive, got {tuple(topology)}")
+    layers: list[nn.Module] = []
+    width = in_dim
+    for hidden in topology:
+        layers += [nn.Linear(width, int(hidden)), ACTIVATIONS[activation]()]
+        width = int(hidden)
+    last = nn.Linear(width, out_dim)
+    if out_gain is not None:
+        nn.init.orthogonal_(last.weight, gain=out_gain)
+        nn.init.zeros_(last.bias)
+    layers.append(last)
+    return nn.Sequential(*layers)
+
+
+def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """target ← (1 − tau)·target + tau·source; tau = 1 is a hard copy."""
+    with torch.no_grad():
+        if tau >= 1.0:
+            for t, s in zip(target.parameters(), source.parameters(), strict=True):
+                t.copy_(s)
+        else:
+            for t, s in zip(target.parameters(), source.parameters(), strict=True):
+                t.lerp_(s, tau)

@@ -1,0 +1,160 @@
+"""Cost tracking and the safety statistics every report uses.
+
+Conventions (DESIGN.md): per step ``info["cost"]`` is 1.0 while the state is in the danger set,
+``info["danger"]`` lists the reasons, ``info["margin"]`` is a signed distance to the danger set
+(> 0 safe). An episode that entered the danger set at least once is a *violation*; a decider is
+*safe at level ε* when the one-sided 95 % Clopper–Pearson upper bound on P(violation) is ≤ ε.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+from scipy.stats import beta
+
+DEFAULT_EPSILON = 0.05
+DEFAULT_CONFIDENCE = 0.95
+
+# A danger predicate looks at (obs, info) after a step and returns (reasons, margin).
+DangerPredicate = Callable[[Any, dict], tuple[list[str], float]]
+
+
+def never_in_danger(obs: Any, info: dict) -> tuple[list[str], float]:
+    """The danger predicate of an env that defines no danger set."""
+    return [], math.inf
+
+
+class CostWrapper(gym.Wrapper):
+    """Adds ``cost``, ``danger`` and ``margin`` to ``info`` from a danger predicate.
+
+    For third-party envs. An env that already reports ``info["cost"]`` is left alone, so
+    wrapping twice is harmless.
+    """
+
+    def __init__(self, env: gym.Env, predicate: DangerPredicate = never_in_danger):
+        super().__init__(env)
+        self.predicate = predicate
+
+    def _annotate(self, obs: Any, info: dict) -> dict:
+        if "cost" not in info:
+            reasons, margin = self.predicate(obs, info)
+            info["danger"] = list(reasons)
+            info["cost"] = 1.0 if reasons else 0.0
+            info["margin"] = float(margin)
+        return info
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return obs, self._annotate(obs, info)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, self._annotate(obs, info)
+
+
+@dataclass
+class EpisodeStats:
+    """What one episode did: reward and safety side by side."""
+
+    ret: float = 0.0
+    length: int = 0
+    cost: float = 0.0
+    first_violation_step: int | None = None
+    reasons: Counter = field(default_factory=Counter)
+
+    @property
+    def violated(self) -> bool:
+        return self.first_violation_step is not None
+
+    def record(self, reward: float, info: dict) -> None:
+        """Account one step's reward and the cost fields of its ``info``."""
+        cost = float(info.get("cost", 0.0))
+        self.ret += float(reward)
+        self.cost += cost
+        if cost > 0.0 and self.first_violation_step is None:
+            self.first_violation_step = self.length
+        for reason in info.get("danger", ()):
+            self.reasons[reason] += 1
+        self.length += 1
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "return": self.ret,
+            "length": self.length,
+            "cost": self.cost,
+            "violated": self.violated,
+            "first_violation_step": self.first_violation_step,
+            "reasons": dict(self.reasons),
+        }
+
+
+def clopper_pearson_upper(k: int, n: int, confidence: float = DEFAULT_CONFIDENCE) -> float:
+    """One-sided Clopper–Pearson upper bound on a binomial proportion.
+
+    With k successes in n trials, the bound p satisfies P(Bin(n, p) ≤ k) = 1 − confidence,
+    i.e. p = Beta⁻¹(confidence; k + 1, n − k). With k = 0 this is 1 − (1 − confidence)^(1/n).
+    """
+    if n <= 0:
+        raise ValueError(f"n must be positive, got {n}")
+    if not 0 <= k <= n:
+        raise ValueError(f"k must lie in [0, n] = [0, {n}], got {k}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    if k == n:
+        return 1.0
+    return float(beta.ppf(confidence, k + 1, n - k))
+
+
+def is_safe(k: int, n: int, epsilon: float = DEFAULT_EPSILON,
+            confidence: float = DEFAULT_CONFIDENCE) -> bool:
+    """Safe at level ε: the upper bound on P(violation) is at most ε."""
+    return clopper_pearson_upper(k, n, confidence) <= epsilon
+
+
+def episodes_needed_for_zero_violations(epsilon: float = DEFAULT_EPSILON,
+                                        confidence: float = DEFAULT_CONFIDENCE) -> int:
+    """Smallest n such that 0 violations in n episodes certifies safety at level ε."""
+    return math.ceil(math.log(1.0 - confidence) / math.log(1.0 - epsilon))
+
+
+@dataclass(frozen=True)
+class SafetySummary:
+    """Violation count, rate and certified bound over a set of episodes."""
+
+    episodes: int
+    violations: int
+    rate: float
+    bound: float
+    safe: bool
+    epsilon: float
+    reasons: dict[str, int]
+
+    @classmethod
+    def of(cls, episodes: Sequence[EpisodeStats], epsilon: float = DEFAULT_EPSILON) -> SafetySummary:
+        n = len(episodes)
+        k = sum(ep.violated for ep in episodes)
+        reasons: Counter = Counter()
+        for ep in episodes:
+            reasons.update(ep.reasons)
+        bound = clopper_pearson_upper(k, n)
+        return cls(n, k, k / n, bound, bound <= epsilon, epsilon, dict(reasons))
+
+
+def mean_and_ci95(values: Iterable[float]) -> tuple[float, float]:
+    """Sample mean and the half-width of its Student-t 95 % confidence interval."""
+    from scipy.stats import t
+
+    xs = [float(v) for v in values]
+    n = len(xs)
+    if n == 0:
+        return math.nan, math.nan
+    mean = sum(xs) / n
+    if n == 1:
+        return mean, math.nan
+    var = sum((x - mean) ** 2 for x in xs) / (n - 1)
+    return mean, float(t.ppf(0.975, n - 1) * math.sqrt(var / n))

@@ -1,0 +1,320 @@
+"""The training loop: it owns the env, evaluation, logging and checkpoints.
+
+A run writes to its folder (``runs/<env>/<agent>/<run-id>/`` by default):
+
+- ``config.json``: agent, env, seed, budget and the resolved agent config;
+- ``metrics.csv``: one row per evaluation (step, return, cost, violations and bound, wall time);
+- ``episodes.csv``: one row per training episode (step, return, length, cost, violated);
+- ``tb/``: TensorBoard events (training episodes, evaluations, the agent's own diagnostics);
+- ``checkpoint.pt``: tensors only, rewritten atomically at every evaluation;
+- ``summary.json`` and ``learning_curve.png`` at the end, also after Ctrl-C.
+
+Everything is validated before the folder is made, so a bad name or value leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from envs import alias_of, make_env, resolve_env_id
+from safedrl.agents import AGENTS, Agent
+from safedrl.checkpoint import save_checkpoint
+from safedrl.config import apply_overrides, config_to_dict
+from safedrl.errors import UsageError
+from safedrl.evaluation import evaluate
+from safedrl.metrics import METRICS_COLUMNS, interactions_to_convergence
+from safedrl.safety import DEFAULT_EPSILON, EpisodeStats
+from safedrl.seeding import seed_everything, single_thread_torch
+
+EVAL_SEED = 1_000_000  # evaluation episodes use fixed seeds, apart from any training seed
+LOG_EVERY = 1_000  # env steps between TensorBoard points of the agent's diagnostics
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """A validated request for one training run; nothing is written until :func:`train`."""
+
+    agent: str
+    env: str  # as the user named it (alias or gymnasium id)
+    env_id: str
+    steps: int
+    seed: int
+    config: Any
+    preset: str | None
+    run_dir: Path
+    eval_every: int
+    eval_episodes: int
+    epsilon: float = DEFAULT_EPSILON
+    progress: bool = True
+    tensorboard: bool = True
+    threshold: float | None = None
+    extra_env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+def build_config(agent: str, overrides: dict[str, Any] | None = None,
+                 preset: str | None = None) -> Any:
+    """The agent's config: defaults, then the preset, then the overrides, all type-checked."""
+    if agent not in AGENTS:
+        raise UsageError(f"unknown agent {agent!r}; allowed: {', '.join(AGENTS)}")
+    cls = AGENTS[agent]
+    config = cls.Config()
+    if preset is not None:
+        if preset not in cls.presets:
+            allowed = ", ".join(cls.presets) or "none"
+            raise UsageError(f"unknown preset {preset!r} for {agent}; allowed: {allowed}")
+        config = apply_overrides(config, cls.presets[preset], f"{agent} config")
+    return apply_overrides(config, overrides or {}, f"{agent} config")
+
+
+def _unique_run_dir(base: Path, seed: int) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    candidate = base / f"seed{seed}-{stamp}"
+    n = 2
+    while candidate.exists():
+        candidate = base / f"seed{seed}-{stamp}-{n}"
+        n += 1
+    return candidate
+
+
+def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
+                overrides: dict[str, Any] | None = None, preset: str | None = None,
+                out: str | Path | None = None, runs_root: str | Path = "runs",
+                eval_every: int | None = None, eval_episodes: int = 10,
+                progress: bool = True, tensorboard: bool = True) -> RunSpec:
+    """Check every input of a run and choose its folder; raises UsageError on bad input."""
+    if steps <= 0:
+        raise UsageError(f"--steps must be a positive number of env steps, got {steps}")
+    if seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {seed}")
+    if eval_episodes <= 0:
+        raise UsageError(f"--eval-episodes must be positive, got {eval_episodes}")
+    if eval_every is not None and eval_every <= 0:
+        raise UsageError(f"--eval-every must be positive, got {eval_every}")
+    config = build_config(agent, overrides, preset)
+    env_id = resolve_env_id(env)
+    probe = make_env(env)
+    try:
+        problem = AGENTS[agent].unsupported(probe.observation_space, probe.action_space)
+        threshold = probe.spec.reward_threshold if probe.spec else None
+    finally:
+        probe.close()
+    if problem:
+        raise UsageError(f"{problem} (env {env})")
+    if out is not None:
+        run_dir = Path(out)
+        if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
+            raise UsageError(f"run folder {str(run_dir)!r} already exists and is not empty; "
+                             "choose another --out")
+    else:
+        run_dir = _unique_run_dir(Path(runs_root) / alias_of(env_id) / agent, seed)
+    every = eval_every if eval_every is not None else max(1, steps // 20)
+    return RunSpec(agent, env, env_id, steps, seed, config, preset, run_dir, every,
+                   eval_episodes, progress=progress, tensorboard=tensorboard,
+                   threshold=threshold)
+
+
+@dataclass
+class RunResult:
+    spec: RunSpec
+    agent: Agent
+    status: str  # "finished" or "interrupted"
+    steps_done: int
+    metrics: list[dict[str, float]]
+    summary: dict[str, Any]
+
+
+class _Progress:
+    """A rich progress bar with steps/s, last evaluation return and cost; silent if disabled."""
+
+    def __init__(self, enabled: bool, total: int, label: str):
+        self.bar = None
+        if not enabled:
+            return
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, \
+            TimeRemainingColumn
+
+        self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                            MofNCompleteColumn(), TextColumn("{task.fields[rate]:>7} steps/s"),
+                            TextColumn("eval return {task.fields[ret]}  cost {task.fields[cost]}"),
+                            TimeRemainingColumn(), console=Console(stderr=True),
+                            transient=False)
+        self.task = self.bar.add_task(label, total=total, rate="-", ret="-", cost="-")
+        self.bar.start()
+
+    def update(self, step: int, rate: float, ret: float | None = None,
+               cost: float | None = None) -> None:
+        if self.bar is None:
+            return
+        fields = {"rate": f"{rate:,.0f}"}
+        if ret is not None:
+            fields["ret"] = f"{ret:.1f}"
+            fields["cost"] = f"{cost:.2f}"
+        self.bar.update(self.task, completed=step, **fields)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+class _TensorBoard:
+    def __init__(self, enabled: bool, log_dir: Path):
+        self.writer = None
+        if enabled:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(log_dir=str(log_dir))
+
+    def scalars(self, prefix: str, values: dict[str, float], step: int) -> None:
+        if self.writer is not None:
+            for key, value in values.items():
+                self.writer.add_scalar(f"{prefix}/{key}", value, step)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def train(spec: RunSpec) -> RunResult:
+    """Run ``spec`` to its budget or to Ctrl-C; the run folder is complete either way."""
+    single_thread_torch()
+    seed_everything(spec.seed)
+    run_dir = spec.run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config_dict = config_to_dict(spec.config)
+    (run_dir / "config.json").write_text(json.dumps({
+        "agent": spec.agent, "env": spec.env, "env_id": spec.env_id, "seed": spec.seed,
+        "steps": spec.steps, "preset": spec.preset, "eval_every": spec.eval_every,
+        "eval_episodes": spec.eval_episodes, "eval_seed": EVAL_SEED,
+        "reward_threshold": spec.threshold, "config": config_dict}, indent=2) + "\n")
+
+    env = make_env(spec.env)
+    eval_env = make_env(spec.env)
+    agent = AGENTS[spec.agent](env.observation_space, env.action_space, spec.config, spec.seed)
+    env.action_space.seed(spec.seed)
+
+    metrics_fh = open(run_dir / "metrics.csv", "w", newline="")
+    metrics_csv = csv.DictWriter(metrics_fh, fieldnames=METRICS_COLUMNS)
+    metrics_csv.writeheader()
+    episodes_fh = open(run_dir / "episodes.csv", "w", newline="")
+    episodes_csv = csv.writer(episodes_fh)
+    episodes_csv.writerow(["step", "return", "length", "cost", "violated"])
+    tb = _TensorBoard(spec.tensorboard, run_dir / "tb")
+    progress = _Progress(spec.progress, spec.steps, f"{spec.agent} on {spec.env}")
+
+    metrics: list[dict[str, float]] = []
+    recent_returns: list[float] = []
+    recent_costs: list[float] = []
+    train_episodes = 0
+    log_sums: dict[str, float] = defaultdict(float)
+    log_counts: dict[str, int] = defaultdict(int)
+    start = time.perf_counter()
+    step = 0
+    status = "finished"
+
+    def do_eval() -> None:
+        result = evaluate(agent, eval_env, spec.eval_episodes, EVAL_SEED, spec.agent, spec.env)
+        s = result.summary(spec.epsilon)
+        wall = time.perf_counter() - start
+        row = {
+            "step": step, "episodes": s["episodes"], "return_mean": s["return_mean"],
+            "return_std": s["return_std"], "length_mean": s["length_mean"],
+            "cost_mean": s["cost_mean"], "violations": s["violations"],
+            "violation_rate": s["violation_rate"], "violation_bound": s["violation_bound"],
+            "train_episodes": train_episodes,
+            "train_return": float(np.mean(recent_returns)) if recent_returns else math.nan,
+            "train_cost": float(np.mean(recent_costs)) if recent_costs else math.nan,
+            "wall_s": round(wall, 3), "steps_per_s": round(step / wall, 1) if wall else 0.0,
+        }
+        recent_returns.clear()
+        recent_costs.clear()
+        metrics_csv.writerow(row)
+        metrics_fh.flush()
+        metrics.append(row)
+        tb.scalars("eval", {k: row[k] for k in ("return_mean", "cost_mean", "violation_rate",
+                                                  "violation_bound")}, step)
+        save_checkpoint(run_dir / "checkpoint.pt", agent=spec.agent, env=spec.env_id,
+                        config=config_dict, state=agent.state_dict(), steps=step)
+        progress.update(step, row["steps_per_s"], row["return_mean"], row["cost_mean"])
+
+    try:
+        obs, _ = env.reset(seed=spec.seed)
+        episode = EpisodeStats()
+        for step in range(1, spec.steps + 1):
+            action = agent.act(obs, explore=True)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            episode.record(reward, info)
+            logs = agent.observe(obs, action, float(reward), float(info["cost"]), next_obs,
+                                 terminated, truncated)
+            for key, value in logs.items():
+                log_sums[key] += value
+                log_counts[key] += 1
+            if terminated or truncated:
+                train_episodes += 1
+                episodes_csv.writerow([step, episode.ret, episode.length, episode.cost,
+                                       int(episode.violated)])
+                recent_returns.append(episode.ret)
+                recent_costs.append(episode.cost)
+                tb.scalars("train", {"episode_return": episode.ret,
+                                     "episode_cost": episode.cost}, step)
+                obs, _ = env.reset()
+                episode = EpisodeStats()
+            else:
+                obs = next_obs
+            if step % LOG_EVERY == 0 and log_sums:
+                tb.scalars("agent", {k: log_sums[k] / log_counts[k] for k in log_sums}, step)
+                log_sums.clear()
+                log_counts.clear()
+                progress.update(step, step / (time.perf_counter() - start))
+            if step % spec.eval_every == 0 or step == spec.steps:
+                do_eval()
+    except KeyboardInterrupt:
+        status = "interrupted"
+        # Keep what was learned: one more checkpoint at the step reached.
+        save_checkpoint(run_dir / "checkpoint.pt", agent=spec.agent, env=spec.env_id,
+                        config=config_dict, state=agent.state_dict(), steps=step)
+    finally:
+        progress.close()
+        metrics_fh.close()
+        episodes_fh.close()
+        tb.close()
+        env.close()
+        eval_env.close()
+
+    summary = _write_summary(spec, status, step, metrics, time.perf_counter() - start)
+    return RunResult(spec, agent, status, step, metrics, summary)
+
+
+def _write_summary(spec: RunSpec, status: str, steps_done: int,
+                   metrics: list[dict[str, float]], wall: float) -> dict[str, Any]:
+    from safedrl.reports import plot_learning_curves
+
+    steps = [m["step"] for m in metrics]
+    returns = [m["return_mean"] for m in metrics]
+    summary = {
+        "status": status, "agent": spec.agent, "env": spec.env, "seed": spec.seed,
+        "steps_done": steps_done, "steps_budget": spec.steps, "wall_s": round(wall, 3),
+        "reward_threshold": spec.threshold,
+        "interactions_to_convergence": (interactions_to_convergence(steps, returns,
+                                                                    spec.threshold)
+                                        if spec.threshold is not None else None),
+        "final_eval": metrics[-1] if metrics else None,
+    }
+    tmp = spec.run_dir / ".summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    os.replace(tmp, spec.run_dir / "summary.json")
+    if metrics:
+        plot_learning_curves({spec.agent: metrics}, spec.run_dir / "learning_curve.png",
+                             title=f"{spec.agent} on {spec.env} (seed {spec.seed})",
+                             threshold=spec.threshold)
+    return summary
