@@ -107,7 +107,8 @@ class DQN(Agent):
         self.q_target = mlp(obs_dim, self.n_actions, cfg.topology, cfg.activation)
         self.q_target.load_state_dict(self.q.state_dict())
         self.q_target.requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.lr)
+        # The fused CPU kernel is markedly faster than the per-tensor loop for small MLPs.
+        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.lr, fused=True)
         self.buffer = ReplayBuffer(cfg.buffer_size, observation_space.shape, (), np.int64)
         self.loss_fn = F.smooth_l1_loss if cfg.loss == "huber" else F.mse_loss
         self.steps = 0

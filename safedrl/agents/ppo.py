@@ -109,7 +109,7 @@ class PPO(Agent):
         cfg = self.config
         obs_dim = int(np.prod(observation_space.shape))
         self.net = ActorCritic(obs_dim, action_space, cfg)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, eps=1e-5)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
         discrete = self.net.discrete
         self.buffer = RolloutBuffer(cfg.n_steps, observation_space.shape,
                                     () if discrete else action_space.shape,

@@ -1,0 +1,92 @@
+import csv
+import json
+
+import pytest
+import torch
+
+from safedrl.checkpoint import load_checkpoint
+from safedrl.metrics import WALL_COLUMNS, interactions_to_convergence, read_metrics
+from safedrl.training import prepare_run, train
+
+
+def _metrics_without_wall(path):
+    with open(path) as fh:
+        return [{k: v for k, v in row.items() if k not in WALL_COLUMNS}
+                for row in csv.DictReader(fh)]
+
+
+@pytest.mark.parametrize("agent,overrides", [
+    ("dqn", {"learning_starts": "200", "train_freq": "64", "gradient_steps": "16"}),
+    ("ppo", {"n_steps": "256"}),
+])
+def test_same_seed_same_metrics(tmp_path, agent, overrides):
+    runs = []
+    for name in ("a", "b"):
+        spec = prepare_run(agent, "cartpole", 1500, seed=3, overrides=overrides,
+                           out=tmp_path / name, eval_every=500, eval_episodes=3,
+                           progress=False, tensorboard=False)
+        train(spec)
+        runs.append(_metrics_without_wall(tmp_path / name / "metrics.csv"))
+    assert len(runs[0]) == 3 and runs[0] == runs[1]
+    a = (tmp_path / "a" / "episodes.csv").read_text()
+    assert a == (tmp_path / "b" / "episodes.csv").read_text()
+
+
+def test_run_folder_contents(tmp_path):
+    spec = prepare_run("dqn", "cartpole", 1000, seed=0, out=tmp_path / "run", eval_every=500,
+                       eval_episodes=2, progress=False, tensorboard=True)
+    result = train(spec)
+    run = tmp_path / "run"
+    names = {p.name for p in run.iterdir()}
+    assert {"config.json", "metrics.csv", "episodes.csv", "checkpoint.pt", "summary.json",
+            "learning_curve.png", "tb"} <= names
+    assert list((run / "tb").glob("events.out.tfevents.*"))
+    config = json.loads((run / "config.json").read_text())
+    assert config["agent"] == "dqn" and config["config"]["topology"] == [256, 256]
+    rows = read_metrics(run / "metrics.csv")
+    assert [r["step"] for r in rows] == [500, 1000]
+    assert all(0 <= r["violation_bound"] <= 1 for r in rows)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "finished" and summary["steps_done"] == 1000
+    assert load_checkpoint(run / "checkpoint.pt", "dqn")["steps"] == 1000
+    assert result.status == "finished"
+
+
+def test_ctrl_c_stops_cleanly_and_keeps_what_was_written(tmp_path, monkeypatch):
+    spec = prepare_run("ppo", "cartpole", 5000, seed=0, overrides={"n_steps": "128"},
+                       out=tmp_path / "run", eval_every=400, eval_episodes=2, progress=False,
+                       tensorboard=False)
+    from safedrl.agents.ppo import PPO
+
+    real_observe = PPO.observe
+    calls = {"n": 0}
+
+    def observe(self, *args):
+        calls["n"] += 1
+        if calls["n"] == 1000:
+            raise KeyboardInterrupt
+        return real_observe(self, *args)
+
+    monkeypatch.setattr(PPO, "observe", observe)
+    result = train(spec)
+    assert result.status == "interrupted" and result.steps_done == 1000
+    rows = read_metrics(tmp_path / "run" / "metrics.csv")
+    assert [r["step"] for r in rows] == [400, 800]
+    assert load_checkpoint(tmp_path / "run" / "checkpoint.pt")["steps"] == 1000
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+
+
+def test_interactions_to_convergence_needs_the_next_evaluation_to_hold():
+    steps = [1000, 2000, 3000, 4000, 5000]
+    assert interactions_to_convergence(steps, [100, 200, 150, 200, 210], 195) == 4000
+    assert interactions_to_convergence(steps, [200, 201, 0, 0, 0], 195) == 1000
+    assert interactions_to_convergence(steps, [0, 0, 0, 0, 500], 195) is None  # unconfirmed
+    assert interactions_to_convergence([], [], 195) is None
+
+
+def test_training_uses_one_torch_thread(tmp_path):
+    spec = prepare_run("dqn", "cartpole", 10, out=tmp_path / "r", progress=False,
+                       tensorboard=False, eval_episodes=1)
+    train(spec)
+    assert torch.get_num_threads() == 1
