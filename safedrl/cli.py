@@ -97,6 +97,17 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", help="folder for the comparison (default runs/<env>/compare/<id>)")
     c.add_argument("--json", action="store_true", help="one JSON object per decider on stdout")
     c.add_argument("--quiet", action="store_true")
+
+    s = sub.add_parser("study", help="run (or resume) an Optuna study from studies/*.toml")
+    s.add_argument("name", help="a study name (see `safedrl list`) or a path to a TOML file")
+    s.add_argument("--agent")
+    s.add_argument("--env")
+    s.add_argument("--steps", type=_count)
+    s.add_argument("--seeds", type=_count, help="training seeds per trial")
+    s.add_argument("--trials", type=_count)
+    s.add_argument("--storage", help="Optuna storage URL (default sqlite:///safedrl-studies.db "
+                   "in the working folder; any RDB URL, or a journal file *.log)")
+    s.add_argument("--quiet", action="store_true")
     return p
 
 
@@ -323,8 +334,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
     (out / "compare.json").write_text(json.dumps(summaries, indent=2) + "\n")
     levels = {s["decider"]: s["return_mean"] for s in summaries if s.get("kind") == "controller"}
     if curves:
+        bounds = {s["decider"]: s["violation_bound"] for s in summaries
+                  if s.get("kind") == "controller"}
         plot_learning_curves(curves, out / "compare.png", title=title,
-                             threshold=threshold, levels=levels)
+                             threshold=threshold, levels=levels, bound_levels=bounds)
     if args.json:
         for s in summaries:
             print(json.dumps(s))
@@ -335,7 +348,56 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"list": cmd_list, "train": cmd_train, "eval": cmd_eval, "compare": cmd_compare}
+def cmd_study(args: argparse.Namespace) -> int:
+    from studies import STUDIES
+    from studies.definition import load_study
+    from studies.runner import (
+        DEFAULT_STORAGE,
+        best_safe_trial,
+        open_storage,
+        run_study,
+        study_name,
+        trial_rows,
+    )
+
+    path = STUDIES.get(args.name) or Path(args.name)
+    if args.name not in STUDIES and not path.is_file():
+        raise UsageError(f"unknown study {args.name!r}; allowed: {', '.join(STUDIES)}, or a "
+                         "path to a study TOML file")
+    defn = load_study(path, {"agent": args.agent, "env": args.env, "steps": args.steps,
+                             "seeds": args.seeds, "trials": args.trials})
+    from envs import resolve_env_id
+
+    resolve_env_id(defn.env)
+    storage = args.storage or DEFAULT_STORAGE
+    open_storage(storage)  # unreachable storage: fail before anything runs
+    print(f"study {study_name(defn)}: {defn.n_trials} trials × {defn.seeds} seed(s) × "
+          f"{defn.steps:,} steps, storage {storage}", file=sys.stderr)
+    start = time.perf_counter()
+    study = run_study(defn, storage, progress=not args.quiet)
+    rows = trial_rows(study, defn.epsilon)
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{study_name(defn)} ({time.perf_counter() - start:.0f} s this run)")
+    for col in (rows[0] if rows else {"trial": 0}):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(*[f"{v:.4g}" if isinstance(v, float) else str(v) for v in r.values()])
+    console = Console() if sys.stdout.isatty() else Console(width=160)
+    console.print(table)
+    best = best_safe_trial(study)
+    if best is None:
+        print(f"no trial is safe at ε = {defn.epsilon} (violation bound ≤ ε); see the cost "
+              "column")
+    else:
+        print(f"best safe trial: #{best.number} {best.params} return {best.value:.1f}, "
+              f"P(violation) ≤ {best.user_attrs['violation_bound']:.3f}")
+    return 0
+
+
+COMMANDS = {"list": cmd_list, "train": cmd_train, "eval": cmd_eval, "compare": cmd_compare,
+            "study": cmd_study}
 
 
 def main(argv: list[str] | None = None) -> int:

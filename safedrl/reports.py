@@ -97,7 +97,8 @@ def write_csv(summaries: Sequence[Mapping[str, Any]], path: str | Path) -> None:
 
 def plot_learning_curves(curves: Mapping[str, Sequence[Mapping[str, float]]], path: str | Path,
                          title: str = "", threshold: float | None = None,
-                         levels: Mapping[str, float] | None = None) -> None:
+                         levels: Mapping[str, float] | None = None,
+                         bound_levels: Mapping[str, float] | None = None) -> None:
     """Evaluation return against env steps for each agent (top) and the violation bound
     (bottom); controllers, which do not learn, are horizontal lines at their level."""
     import matplotlib
@@ -114,6 +115,8 @@ def plot_learning_curves(curves: Mapping[str, Sequence[Mapping[str, float]]], pa
     styles = ["--", ":", "-."]
     for i, (name, level) in enumerate((levels or {}).items()):
         ax_r.axhline(level, ls=styles[i % 3], color=f"C{len(curves) + i}", label=f"{name}")
+    for i, (name, level) in enumerate((bound_levels or {}).items()):
+        ax_c.axhline(level, ls=styles[i % 3], color=f"C{len(curves) + i}", label=f"{name}")
     if threshold is not None:
         ax_r.axhline(threshold, color="grey", lw=0.8, label=f"threshold {threshold:g}")
     ax_r.set_ylabel("evaluation return")

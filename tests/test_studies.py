@@ -1,0 +1,130 @@
+"""Studies: a grid study runs one trial per point, resumes after an interruption, and rejects
+malformed definitions before anything runs."""
+
+import textwrap
+
+import optuna
+import pytest
+
+from safedrl.cli import main
+from safedrl.errors import UsageError
+from studies import STUDIES
+from studies.definition import load_study
+from studies.runner import best_safe_trial, run_study, study_name
+
+TINY = """
+[study]
+agent = "ppo"
+env = "cartpole"
+steps = 256
+seeds = 1
+sampler = "grid"
+eval_episodes = 1
+certify_episodes = 3
+
+[fixed]
+n_steps = 128
+batch_size = 64
+
+[space.lr]
+values = [1e-3, 3e-4]
+
+[space.clip_range]
+values = [0.1, 0.2]
+"""
+
+
+def _write(tmp_path, text, name="tiny.toml"):
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def test_grid_study_runs_one_trial_per_point(in_tmp):
+    defn = load_study(_write(in_tmp, TINY))
+    study = run_study(defn, "sqlite:///s.db", progress=False)
+    trials = study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))
+    assert len(trials) == 4
+    assert sorted((t.params["lr"], t.params["clip_range"]) for t in trials) == [
+        (3e-4, 0.1), (3e-4, 0.2), (1e-3, 0.1), (1e-3, 0.2)]
+    for t in trials:
+        assert {"cost_mean", "violation_bound", "interactions_to_convergence", "wall_s",
+                "run_dirs", "constraint"} <= set(t.user_attrs)
+        assert t.user_attrs["constraint"][0] == pytest.approx(
+            t.user_attrs["violation_bound"] - 0.05)
+    # A second run of the same command finds nothing left to do.
+    again = run_study(defn, "sqlite:///s.db", progress=False)
+    assert len(again.trials) == 4
+    # 3 certification episodes can never certify 5 %: no trial is called safe.
+    assert best_safe_trial(again) is None
+
+
+def test_interrupted_study_resumes_to_completion(in_tmp, monkeypatch):
+    defn = load_study(_write(in_tmp, TINY))
+    import studies.runner as runner
+
+    real_train = runner.train
+    calls = {"n": 0}
+
+    def flaky_train(spec):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real_train(spec)
+
+    monkeypatch.setattr(runner, "train", flaky_train)
+    with pytest.raises(KeyboardInterrupt):
+        run_study(defn, "sqlite:///s.db", progress=False)
+    study = optuna.load_study(study_name=study_name(defn), storage="sqlite:///s.db")
+    states = [t.state for t in study.trials]
+    assert states.count(optuna.trial.TrialState.COMPLETE) == 2
+    monkeypatch.setattr(runner, "train", real_train)
+    study = run_study(defn, "sqlite:///s.db", progress=False)
+    complete = study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))
+    assert len({(t.params["lr"], t.params["clip_range"]) for t in complete}) == 4
+
+
+@pytest.mark.parametrize("text,message", [
+    ("[study\nagent=", "not valid TOML"),
+    ('[study]\nagent = "ppo"\nenv = "cartpole"\n', "[study] needs 'steps'"),
+    ('[study]\nagent = "ppo"\nenv = "cartpole"\nsteps = 10\n[space.learning_rate]\n'
+     'values = [1]\n', "unknown parameter 'learning_rate' in the search space of ppo"),
+    ('[study]\nagent = "ppo"\nenv = "cartpole"\nsteps = 10\n[space.lr]\nvalues = ["x"]\n',
+     "bad value 'x' for ppo config key 'lr'"),
+    ('[study]\nagent = "ppo"\nenv = "cartpole"\nsteps = 10\nsampler = "cma"\n[space.lr]\n'
+     'values = [1e-3]\n', "sampler 'cma' unknown"),
+    ('[study]\nagent = "ppo"\nenv = "cartpole"\nsteps = 10\n[space.lr]\nlow = 1e-4\n'
+     'high = 1e-2\n', "the grid sampler needs values"),
+    ('[study]\nagent = "ppo"\nenv = "cartpole"\nsteps = "many"\n[space.lr]\nvalues = [1e-3]\n',
+     "steps must be an integer"),
+    ('[study]\nagent = "ppo"\nenv = "cartpole"\nsteps = 10\nworkers = 2\n[space.lr]\n'
+     'values = [1e-3]\n', "unknown [study] key(s) ['workers']"),
+])
+def test_malformed_study_files(tmp_path, text, message):
+    with pytest.raises(UsageError, match=None) as err:
+        load_study(_write(tmp_path, text))
+    assert message in str(err.value)
+
+
+def test_cli_study_errors_are_one_line(capsys, in_tmp):
+    bad = _write(in_tmp, '[study]\nagent = "ppo"\nenv = "cartpole"\nsteps = 10\n'
+                 '[space.nope]\nvalues = [1]\n', name="bad.toml")
+    for argv, message in [
+        (["study", str(bad)], "unknown parameter 'nope'"),
+        (["study", "no-such-study"], "unknown study 'no-such-study'"),
+        (["study", str(_write(in_tmp, TINY)), "--storage", "postgresql://nobody@127.0.0.1:1/x"],
+         "cannot open study storage"),
+    ]:
+        code = main(argv)
+        err = capsys.readouterr().err
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (in_tmp / "runs").exists()
+
+
+def test_shipped_studies_are_valid():
+    assert "tau-sweep" in STUDIES
+    for path in STUDIES.values():
+        defn = load_study(path)
+        assert defn.n_trials >= 1
+    tau = load_study(STUDIES["tau-sweep"])
+    assert tau.grid == {"tau": [0.01, 0.025, 0.075]}
