@@ -148,12 +148,13 @@ def _overrides(sets: list[str]) -> dict[str, str]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from envs import make_env
     from safedrl.training import prepare_run, train
 
     spec = prepare_run(args.agent, args.env, args.steps, args.seed, _overrides(args.sets),
                        args.preset, args.out, eval_every=args.eval_every,
                        eval_episodes=args.eval_episodes, progress=not args.quiet,
-                       tensorboard=not args.no_tensorboard)
+                       tensorboard=not args.no_tensorboard, env_maker=make_env)
     result = train(spec)
     final = result.summary["final_eval"] or {}
     conv = result.summary["interactions_to_convergence"]
@@ -291,7 +292,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError(f"comparison folder {str(out)!r} already exists and is not empty; "
                          "choose another --out")
     specs = {a: prepare_run(a, args.env, args.train_steps, args.seed, sets[a], presets.get(a),
-                            out / "runs" / a, progress=not args.quiet) for a in to_train}
+                            out / "runs" / a, progress=not args.quiet, env_maker=make_env)
+             for a in to_train}
     env = make_env(args.env)
     deciders = {t: _load_decider(t, args.env, env) for t in tokens if t not in to_train}
 

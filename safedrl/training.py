@@ -10,6 +10,10 @@ A run writes to its folder (``runs/<env>/<agent>/<run-id>/`` by default):
 - ``summary.json`` and ``learning_curve.png`` at the end, also after Ctrl-C.
 
 Everything is validated before the folder is made, so a bad name or value leaves nothing behind.
+
+The core does not import ``envs`` (DESIGN.md): the caller passes ``env_maker``, a function from
+an env name to an env (the CLI and the studies pass ``envs.make_env``, which knows the aliases).
+The default makes any registered gymnasium id, with the cost fields guaranteed.
 """
 
 from __future__ import annotations
@@ -20,24 +24,34 @@ import math
 import os
 import time
 from collections import defaultdict
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
-from envs import alias_of, make_env, resolve_env_id
 from safedrl.agents import AGENTS, Agent
 from safedrl.checkpoint import save_checkpoint
 from safedrl.config import apply_overrides, config_to_dict
 from safedrl.errors import UsageError
 from safedrl.evaluation import evaluate
 from safedrl.metrics import METRICS_COLUMNS, interactions_to_convergence
-from safedrl.safety import DEFAULT_EPSILON, EpisodeStats
+from safedrl.safety import DEFAULT_EPSILON, CostWrapper, EpisodeStats
 from safedrl.seeding import seed_everything, single_thread_torch
 
 EVAL_SEED = 1_000_000  # evaluation episodes use fixed seeds, apart from any training seed
 LOG_EVERY = 1_000  # env steps between TensorBoard points of the agent's diagnostics
+
+EnvMaker = Callable[[str], gym.Env]
+
+
+def make_gymnasium_env(name: str) -> gym.Env:
+    """Any registered gymnasium id, with ``info["cost"]`` guaranteed (zero if it has none)."""
+    if name not in gym.registry:
+        raise UsageError(f"unknown env {name!r}; allowed: any registered gymnasium id")
+    return CostWrapper(gym.make(name))
 
 
 @dataclass(frozen=True)
@@ -58,7 +72,7 @@ class RunSpec:
     progress: bool = True
     tensorboard: bool = True
     threshold: float | None = None
-    extra_env_kwargs: dict[str, Any] = field(default_factory=dict)
+    env_maker: EnvMaker = make_gymnasium_env
 
 
 def build_config(agent: str, overrides: dict[str, Any] | None = None,
@@ -90,7 +104,8 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                 overrides: dict[str, Any] | None = None, preset: str | None = None,
                 out: str | Path | None = None, runs_root: str | Path = "runs",
                 eval_every: int | None = None, eval_episodes: int = 10,
-                progress: bool = True, tensorboard: bool = True) -> RunSpec:
+                progress: bool = True, tensorboard: bool = True,
+                env_maker: EnvMaker = make_gymnasium_env) -> RunSpec:
     """Check every input of a run and choose its folder; raises UsageError on bad input."""
     if steps <= 0:
         raise UsageError(f"--steps must be a positive number of env steps, got {steps}")
@@ -101,10 +116,10 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     if eval_every is not None and eval_every <= 0:
         raise UsageError(f"--eval-every must be positive, got {eval_every}")
     config = build_config(agent, overrides, preset)
-    env_id = resolve_env_id(env)
-    probe = make_env(env)
+    probe = env_maker(env)
     try:
         problem = AGENTS[agent].unsupported(probe.observation_space, probe.action_space)
+        env_id = probe.spec.id if probe.spec else env
         threshold = probe.spec.reward_threshold if probe.spec else None
     finally:
         probe.close()
@@ -116,11 +131,11 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
             raise UsageError(f"run folder {str(run_dir)!r} already exists and is not empty; "
                              "choose another --out")
     else:
-        run_dir = _unique_run_dir(Path(runs_root) / alias_of(env_id) / agent, seed)
+        run_dir = _unique_run_dir(Path(runs_root) / env.replace("/", "_") / agent, seed)
     every = eval_every if eval_every is not None else max(1, steps // 20)
     return RunSpec(agent, env, env_id, steps, seed, config, preset, run_dir, every,
                    eval_episodes, progress=progress, tensorboard=tensorboard,
-                   threshold=threshold)
+                   threshold=threshold, env_maker=env_maker)
 
 
 @dataclass
@@ -203,8 +218,8 @@ def train(spec: RunSpec) -> RunResult:
         "eval_episodes": spec.eval_episodes, "eval_seed": EVAL_SEED,
         "reward_threshold": spec.threshold, "config": config_dict}, indent=2) + "\n")
 
-    env = make_env(spec.env)
-    eval_env = make_env(spec.env)
+    env = spec.env_maker(spec.env)
+    eval_env = spec.env_maker(spec.env)
     agent = AGENTS[spec.agent](env.observation_space, env.action_space, spec.config, spec.seed)
     env.action_space.seed(spec.seed)
 

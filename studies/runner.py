@@ -82,7 +82,8 @@ def _objective(defn: StudyDef, name: str, runs_root: Path, progress: bool):
             if out.exists():  # left by an interrupted earlier attempt of this trial number
                 out = out.with_name(f"seed{seed}-{int(time.time())}")
             spec = prepare_run(defn.agent, defn.env, defn.steps, seed, overrides=overrides,
-                               out=out, eval_episodes=defn.eval_episodes, progress=progress)
+                               out=out, eval_episodes=defn.eval_episodes, progress=progress,
+                               env_maker=make_env)
             result = train(spec)
             if result.status != "finished":
                 raise KeyboardInterrupt

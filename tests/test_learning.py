@@ -7,6 +7,7 @@ blog uses) and holds it for the next evaluation too, i.e. that interactions to c
 
 import pytest
 
+from envs import make_env
 from safedrl.metrics import interactions_to_convergence
 from safedrl.training import prepare_run, train
 
@@ -21,7 +22,7 @@ CASES = {
 def test_agent_reaches_195_on_cartpole(tmp_path, agent):
     steps, seed, every, overrides = CASES[agent]
     spec = prepare_run(agent, "cartpole", steps, seed, overrides=overrides, out=tmp_path / "run",
-                       eval_every=every, eval_episodes=10, progress=False, tensorboard=False)
+                       eval_every=every, eval_episodes=10, progress=False, tensorboard=False, env_maker=make_env)
     result = train(spec)
     returns = [m["return_mean"] for m in result.metrics]
     steps_to = interactions_to_convergence([m["step"] for m in result.metrics], returns, 195.0)

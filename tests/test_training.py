@@ -4,6 +4,7 @@ import json
 import pytest
 import torch
 
+from envs import make_env
 from safedrl.checkpoint import load_checkpoint
 from safedrl.metrics import WALL_COLUMNS, interactions_to_convergence, read_metrics
 from safedrl.training import prepare_run, train
@@ -24,7 +25,7 @@ def test_same_seed_same_metrics(tmp_path, agent, overrides):
     for name in ("a", "b"):
         spec = prepare_run(agent, "cartpole", 1500, seed=3, overrides=overrides,
                            out=tmp_path / name, eval_every=500, eval_episodes=3,
-                           progress=False, tensorboard=False)
+                           progress=False, tensorboard=False, env_maker=make_env)
         train(spec)
         runs.append(_metrics_without_wall(tmp_path / name / "metrics.csv"))
     assert len(runs[0]) == 3 and runs[0] == runs[1]
@@ -34,7 +35,7 @@ def test_same_seed_same_metrics(tmp_path, agent, overrides):
 
 def test_run_folder_contents(tmp_path):
     spec = prepare_run("dqn", "cartpole", 1000, seed=0, out=tmp_path / "run", eval_every=500,
-                       eval_episodes=2, progress=False, tensorboard=True)
+                       eval_episodes=2, progress=False, tensorboard=True, env_maker=make_env)
     result = train(spec)
     run = tmp_path / "run"
     names = {p.name for p in run.iterdir()}
@@ -55,7 +56,7 @@ def test_run_folder_contents(tmp_path):
 def test_ctrl_c_stops_cleanly_and_keeps_what_was_written(tmp_path, monkeypatch):
     spec = prepare_run("ppo", "cartpole", 5000, seed=0, overrides={"n_steps": "128"},
                        out=tmp_path / "run", eval_every=400, eval_episodes=2, progress=False,
-                       tensorboard=False)
+                       tensorboard=False, env_maker=make_env)
     from safedrl.agents.ppo import PPO
 
     real_observe = PPO.observe
@@ -87,6 +88,6 @@ def test_interactions_to_convergence_needs_the_next_evaluation_to_hold():
 
 def test_training_uses_one_torch_thread(tmp_path):
     spec = prepare_run("dqn", "cartpole", 10, out=tmp_path / "r", progress=False,
-                       tensorboard=False, eval_episodes=1)
+                       tensorboard=False, eval_episodes=1, env_maker=make_env)
     train(spec)
     assert torch.get_num_threads() == 1
