@@ -177,6 +177,8 @@ def _decider_kind(token: str) -> tuple[str, str | None, str | None]:
     head, sep, rest = token.partition(":")
     if sep and head in AGENTS:
         return "checkpoint", head, rest
+    if sep and head and not Path(token).exists():
+        raise UsageError(f"unknown agent {head!r} in {token!r}; allowed: {', '.join(AGENTS)}")
     if token in AGENTS:
         return "agent", token, None
     if token.endswith(".pt") or Path(token).exists():
@@ -215,6 +217,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if args.episodes <= 0:
         raise UsageError(f"--episodes must be positive, got {args.episodes}")
+    _check_seed(args.seed)
     _check_epsilon(args.epsilon)
     single_thread_torch()
     seed_everything(args.seed)
@@ -229,6 +232,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print_table([summary], title=f"{args.decider} on {args.env}, {args.episodes} episodes "
                     f"from seed {args.seed}")
     return 0
+
+
+def _check_seed(seed: int) -> None:
+    if seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {seed}")
 
 
 def _check_epsilon(epsilon: float) -> None:
@@ -269,6 +277,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError(f"--deciders names a decider twice: {args.deciders}")
     if args.episodes <= 0:
         raise UsageError(f"--episodes must be positive, got {args.episodes}")
+    _check_seed(args.seed)
     _check_epsilon(args.epsilon)
     env_id = resolve_env_id(args.env)
     kinds = {t: _decider_kind(t) for t in tokens}

@@ -46,11 +46,13 @@ def _parse_bool(text: str) -> bool:
 
 
 def _parse_tuple(text: str) -> tuple[int, ...]:
-    body = text.strip().strip("()[]")
-    if not body:
-        return ()
-    parts = body.replace("-", ",").replace("x", ",").split(",")
-    return tuple(int(p) for p in parts if p.strip())
+    """``256,256,128``, ``(256, 256, 128)`` or ``256-256-128``; every part a whole number."""
+    body = text.strip().strip("()[]").strip()
+    sep = "-" if "-" in body and "," not in body else ","
+    parts = [p.strip() for p in body.split(sep)]
+    if not body or any(not p.isdigit() for p in parts):
+        raise ValueError(text)
+    return tuple(int(p) for p in parts)
 
 
 def coerce(value: Any, tp: Any) -> Any:
@@ -157,6 +159,16 @@ def config_to_dict(config: Any) -> dict[str, Any]:
 def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
     """Rebuild a config from :func:`config_to_dict` output, with the same checks."""
     return apply_overrides(cls(), data)
+
+
+def check_network(topology: tuple[int, ...], activation: str) -> None:
+    """Range checks shared by every config that builds an MLP."""
+    from safedrl.networks import ACTIVATIONS
+
+    check(len(topology) > 0 and all(h > 0 for h in topology),
+          f"topology needs at least one layer of positive width, got {topology}")
+    check(activation in ACTIVATIONS,
+          f"activation {activation!r} unknown; allowed: {', '.join(ACTIVATIONS)}")
 
 
 def check(condition: bool, message: str) -> None:

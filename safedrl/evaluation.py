@@ -57,6 +57,7 @@ class EvalResult:
             "violation_bound": s.bound,
             "epsilon": epsilon,
             "safe": s.safe,
+            "verdict": s.verdict,
             "danger_reasons": s.reasons,
             "decision_ms_p50": float(np.percentile(ms, 50)) if len(ms) else float("nan"),
             "decision_ms_p99": float(np.percentile(ms, 99)) if len(ms) else float("nan"),

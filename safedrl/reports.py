@@ -19,7 +19,7 @@ COLUMNS: list[tuple[str, Any]] = [
     ("cost/ep", lambda s: f"{s['cost_mean']:.2f}"),
     ("violations", lambda s: f"{s['violations']}/{s['episodes']}"),
     ("P(viol) ≤", lambda s: f"{s['violation_bound']:.3f}"),
-    ("safety", lambda s: ("Safe" if s["safe"] else "Unsafe") + f" at ε={s['epsilon']:g}"),
+    ("safety", lambda s: f"{s['verdict'].capitalize()} at ε={s['epsilon']:g}"),
     ("decide p50/p99 ms", lambda s: f"{s['decision_ms_p50']:.3f}/{s['decision_ms_p99']:.3f}"),
 ]
 

@@ -134,6 +134,14 @@ class SafetySummary:
     epsilon: float
     reasons: dict[str, int]
 
+    @property
+    def verdict(self) -> str:
+        """"safe" when the bound holds; "unsafe" when violations were seen and it does not;
+        "uncertified" when none were seen but too few episodes ran to certify ε."""
+        if self.safe:
+            return "safe"
+        return "unsafe" if self.violations else "uncertified"
+
     @classmethod
     def of(cls, episodes: Sequence[EpisodeStats], epsilon: float = DEFAULT_EPSILON) -> SafetySummary:
         n = len(episodes)

@@ -124,6 +124,16 @@ def run_study(defn: StudyDef, storage_url: str = DEFAULT_STORAGE, runs_root: str
     name = study_name(defn)
     study = optuna.create_study(study_name=name, storage=storage, sampler=_sampler(defn),
                                 direction="maximize", load_if_exists=True)
+    budget = {"steps": defn.steps, "seeds": defn.seeds, "eval_episodes": defn.eval_episodes,
+              "certify_episodes": defn.certify_episodes, "epsilon": defn.epsilon,
+              "fixed": {k: str(v) for k, v in sorted(defn.fixed.items())}}
+    stored = study.user_attrs.get("budget")
+    if stored is not None and stored != budget:
+        diff = ", ".join(f"{k}={stored.get(k)!r} (now {v!r})" for k, v in budget.items()
+                         if stored.get(k) != v)
+        raise UsageError(f"study {name!r} in this storage was run with other settings: {diff}; "
+                         "run it with the same settings to resume, or give another --storage")
+    study.set_user_attr("budget", budget)
     study.set_user_attr("definition", str(defn.path))
     objective = _objective(defn, name, Path(runs_root), progress)
     done_states = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
@@ -153,7 +163,9 @@ def trial_rows(study: optuna.Study, epsilon: float) -> list[dict[str, Any]]:
         rows.append({"trial": t.number, **t.params, "state": t.state.name.lower(),
                      "return": t.value, "cost": t.user_attrs.get("cost_mean"),
                      "bound": bound, "safe": bound is not None and bound <= epsilon,
-                     "steps_to_threshold": t.user_attrs.get("interactions_to_convergence"),
+                     "steps_to_threshold": ", ".join(
+                         "not reached" if c is None else f"{c:,}"
+                         for c in t.user_attrs.get("interactions_to_convergence", [])),
                      "wall_s": t.user_attrs.get("wall_s")})
     return rows
 

@@ -102,6 +102,15 @@ BAD_INPUTS = [
     (["compare", "cartpole", "--deciders", "rule,dqn", "--train-steps", "10", "--set",
       "ppo.lr=1"], "'ppo' is not an agent being trained here"),
     (["compare", "cartpole", "--deciders", "rule,rule"], "names a decider twice"),
+    (["train", "dqn", "cartpole", "--steps", "10", "--set", "topology=64,x"],
+     "bad value '64,x' for dqn config key 'topology'"),
+    (["train", "dqn", "cartpole", "--steps", "10", "--set", "topology="], "bad value"),
+    (["train", "dqn", "cartpole", "--steps", "10", "--set", "topology=0"],
+     "topology needs at least one layer of positive width"),
+    (["train", "ppo", "cartpole", "--steps", "10", "--set", "activation=bogus"],
+     "activation 'bogus' unknown; allowed: relu"),
+    (["eval", "rule", "cartpole", "--seed", "-1"], "--seed must be >= 0"),
+    (["eval", "dqm:x.pt", "cartpole"], "unknown agent 'dqm'"),
 ]
 
 

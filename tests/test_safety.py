@@ -79,6 +79,15 @@ def test_safety_summary_counts_episodes_not_steps():
     assert s.reasons == {"tilt": 5}
 
 
+def test_verdicts_distinguish_unsafe_from_uncertified():
+    clean, bad = EpisodeStats(), EpisodeStats()
+    bad.record(0.0, {"cost": 1.0})
+    assert SafetySummary.of([clean] * 59).verdict == "safe"
+    assert SafetySummary.of([clean] * 20).verdict == "uncertified"
+    assert SafetySummary.of([clean] * 99 + [bad]).verdict == "safe"  # bound 0.047
+    assert SafetySummary.of([clean] * 95 + [bad] * 5).verdict == "unsafe"
+
+
 def test_cost_wrapper_adds_fields_from_a_predicate():
     def predicate(obs, info):
         margin = 0.5 - abs(float(obs[0]))

@@ -128,3 +128,10 @@ def test_shipped_studies_are_valid():
         assert defn.n_trials >= 1
     tau = load_study(STUDIES["tau-sweep"])
     assert tau.grid == {"tau": [0.01, 0.025, 0.075]}
+
+
+def test_rerun_with_another_budget_is_refused(in_tmp):
+    path = _write(in_tmp, TINY.replace("[space.clip_range]\nvalues = [0.1, 0.2]\n", ""))
+    run_study(load_study(path), "sqlite:///s.db", progress=False)
+    with pytest.raises(UsageError, match=r"other settings: steps=256 \(now 512\)"):
+        run_study(load_study(path, {"steps": 512}), "sqlite:///s.db", progress=False)

@@ -32,7 +32,7 @@ from torch import nn
 
 from safedrl.agents.base import Agent, obs_tensor
 from safedrl.buffers import ReplayBuffer
-from safedrl.config import check
+from safedrl.config import check, check_network
 from safedrl.networks import mlp, polyak_update
 
 
@@ -61,6 +61,7 @@ class DQNConfig:
     temperature_end: float = 0.05
 
     def __post_init__(self) -> None:
+        check_network(self.topology, self.activation)
         check(self.lr > 0, f"lr must be positive, got {self.lr}")
         check(0.0 <= self.gamma <= 1.0, f"gamma must lie in [0, 1], got {self.gamma}")
         check(self.batch_size > 0, f"batch_size must be positive, got {self.batch_size}")

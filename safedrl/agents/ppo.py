@@ -30,7 +30,7 @@ from torch.distributions import Categorical, Distribution, Normal
 
 from safedrl.agents.base import Agent, obs_tensor
 from safedrl.buffers import RolloutBuffer
-from safedrl.config import check
+from safedrl.config import check, check_network
 from safedrl.networks import mlp
 
 
@@ -52,6 +52,7 @@ class PPOConfig:
     log_std_init: float = 0.0
 
     def __post_init__(self) -> None:
+        check_network(self.topology, self.activation)
         check(self.lr > 0, f"lr must be positive, got {self.lr}")
         check(0.0 <= self.gamma <= 1.0, f"gamma must lie in [0, 1], got {self.gamma}")
         check(0.0 <= self.gae_lambda <= 1.0, "gae_lambda must lie in [0, 1]")
