@@ -380,23 +380,23 @@ def cmd_study(args: argparse.Namespace) -> int:
     from envs import resolve_env_id
 
     resolve_env_id(defn.env)
-    storage = args.storage or DEFAULT_STORAGE
-    open_storage(storage)  # unreachable storage: fail before anything runs
+    url = args.storage or DEFAULT_STORAGE
+    storage = open_storage(url)  # unreachable storage: fail before anything runs
     print(f"study {study_name(defn)}: {defn.n_trials} trials × {defn.seeds} seed(s) × "
-          f"{defn.steps:,} steps, storage {storage}", file=sys.stderr)
+          f"{defn.steps:,} steps, storage {url}", file=sys.stderr)
     start = time.perf_counter()
     study = run_study(defn, storage, progress=not args.quiet)
-    rows = trial_rows(study, defn.epsilon)
-    from rich.console import Console
+    rows = trial_rows(study)
     from rich.table import Table
+
+    from safedrl.reports import terminal
 
     table = Table(title=f"{study_name(defn)} ({time.perf_counter() - start:.0f} s this run)")
     for col in (rows[0] if rows else {"trial": 0}):
         table.add_column(col, justify="right")
     for r in rows:
         table.add_row(*[f"{v:.4g}" if isinstance(v, float) else str(v) for v in r.values()])
-    console = Console() if sys.stdout.isatty() else Console(width=160)
-    console.print(table)
+    terminal().print(table)
     best = best_safe_trial(study)
     if best is None:
         print(f"no trial is safe at ε = {defn.epsilon} (violation bound ≤ ε); see the cost "

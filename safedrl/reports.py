@@ -56,8 +56,15 @@ def table_rows(summaries: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[
     return header, rows
 
 
-def print_table(summaries: Sequence[Mapping[str, Any]], title: str = "") -> None:
+def terminal():
+    """A rich console on stdout; files and pipes get whole tables, unwrapped."""
     from rich.console import Console
+
+    console = Console()
+    return console if console.is_terminal else Console(width=160)
+
+
+def print_table(summaries: Sequence[Mapping[str, Any]], title: str = "") -> None:
     from rich.table import Table
 
     header, rows = table_rows(summaries)
@@ -66,10 +73,7 @@ def print_table(summaries: Sequence[Mapping[str, Any]], title: str = "") -> None
         table.add_column(h, justify="left" if h == "decider" else "right")
     for row in rows:
         table.add_row(*row)
-    console = Console()
-    if not console.is_terminal:
-        console = Console(width=160)  # files and pipes get the whole table, unwrapped
-    console.print(table)
+    terminal().print(table)
 
 
 def markdown_table(summaries: Sequence[Mapping[str, Any]]) -> str:

@@ -120,7 +120,7 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
 
     fields = config_fields(AGENTS[agent].Config)
     fixed = dict(data.get("fixed", {}))
-    build_config(agent, fixed)  # unknown keys and bad values fail here
+    base = build_config(agent, fixed)  # unknown keys and bad values fail here
     space = []
     for name, spec in data.get("space", {}).items():
         if name not in fields:
@@ -133,7 +133,7 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
             if not isinstance(values, list) or not values:
                 raise _fail(path, f"[space.{name}] values must be a non-empty list")
             for v in values:  # each value must be valid for the field
-                apply_overrides(build_config(agent, fixed), {name: v}, f"{agent} config")
+                apply_overrides(base, {name: v}, f"{agent} config")
             space.append(Param(name, values=tuple(values)))
         elif "low" in spec and "high" in spec:
             if sampler == "grid":

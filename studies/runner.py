@@ -37,6 +37,11 @@ def _constraints(trial: optuna.trial.FrozenTrial) -> list[float]:
     return trial.user_attrs.get(CONSTRAINT_ATTR, [1.0])
 
 
+def is_safe_trial(trial: optuna.trial.FrozenTrial) -> bool:
+    """Every constraint (violation bound − ε) satisfied."""
+    return all(c <= 0 for c in _constraints(trial))
+
+
 def open_storage(url: str) -> optuna.storages.BaseStorage:
     """Optuna storage from a URL; a UsageError when it cannot be reached."""
     # Heartbeats (which mark trials of dead workers failed) are flagged experimental by Optuna.
@@ -116,11 +121,13 @@ def _objective(defn: StudyDef, name: str, runs_root: Path, progress: bool):
     return objective
 
 
-def run_study(defn: StudyDef, storage_url: str = DEFAULT_STORAGE, runs_root: str | Path = "runs/studies",
-              progress: bool = True) -> optuna.Study:
-    """Create or resume the study and run its remaining trials."""
+def run_study(defn: StudyDef, storage: str | optuna.storages.BaseStorage = DEFAULT_STORAGE,
+              runs_root: str | Path = "runs/studies", progress: bool = True) -> optuna.Study:
+    """Create or resume the study and run its remaining trials; ``storage`` is a URL or an
+    already opened storage."""
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    storage = open_storage(storage_url)
+    if isinstance(storage, str):
+        storage = open_storage(storage)
     name = study_name(defn)
     study = optuna.create_study(study_name=name, storage=storage, sampler=_sampler(defn),
                                 direction="maximize", load_if_exists=True)
@@ -138,12 +145,10 @@ def run_study(defn: StudyDef, storage_url: str = DEFAULT_STORAGE, runs_root: str
     objective = _objective(defn, name, Path(runs_root), progress)
     done_states = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
     if defn.sampler == "grid":
-        points = [dict(zip(defn.grid, combo, strict=True))
-                  for combo in itertools.product(*defn.grid.values())]
-        for point in points:
-            finished = [t for t in study.get_trials(deepcopy=False, states=done_states)
-                        if t.params == point]
-            if finished:
+        finished = [t.params for t in study.get_trials(deepcopy=False, states=done_states)]
+        for combo in itertools.product(*defn.grid.values()):
+            point = dict(zip(defn.grid, combo, strict=True))
+            if point in finished:
                 continue
             study.enqueue_trial(point)
             study.optimize(objective, n_trials=1)
@@ -154,15 +159,14 @@ def run_study(defn: StudyDef, storage_url: str = DEFAULT_STORAGE, runs_root: str
     return study
 
 
-def trial_rows(study: optuna.Study, epsilon: float) -> list[dict[str, Any]]:
+def trial_rows(study: optuna.Study) -> list[dict[str, Any]]:
     rows = []
     for t in study.get_trials(deepcopy=False):
         if t.state not in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED):
             continue
-        bound = t.user_attrs.get("violation_bound")
         rows.append({"trial": t.number, **t.params, "state": t.state.name.lower(),
                      "return": t.value, "cost": t.user_attrs.get("cost_mean"),
-                     "bound": bound, "safe": bound is not None and bound <= epsilon,
+                     "bound": t.user_attrs.get("violation_bound"), "safe": is_safe_trial(t),
                      "steps_to_threshold": ", ".join(
                          "not reached" if c is None else f"{c:,}"
                          for c in t.user_attrs.get("interactions_to_convergence", [])),
@@ -172,5 +176,5 @@ def trial_rows(study: optuna.Study, epsilon: float) -> list[dict[str, Any]]:
 
 def best_safe_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
     safe = [t for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
-            if all(c <= 0 for c in _constraints(t))]
+            if is_safe_trial(t)]
     return max(safe, key=lambda t: t.value) if safe else None
