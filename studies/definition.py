@@ -6,7 +6,7 @@
     steps = 20000          # training budget of each run
     seeds = 1              # runs per trial (seeds 0 … seeds-1); the trial's value is their mean
     sampler = "grid"       # grid, tpe or random
-    trials = 0             # 0: the grid's size (grid) — required for tpe and random
+    trials = 0             # tpe and random only (required there); the grid runs every point
     epsilon = 0.05         # safety level of the constraint
     eval_episodes = 10     # episodes of each periodic evaluation during training
     certify_episodes = 100 # episodes of the final evaluation that gives value, cost and bound
@@ -71,7 +71,7 @@ class StudyDef:
 
     @property
     def n_trials(self) -> int:
-        if self.trials:
+        if self.sampler != "grid":
             return self.trials
         n = 1
         for p in self.space:
@@ -150,6 +150,9 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
         raise _fail(path, "the search space is empty; add a [space.<field>] table")
     if sampler != "grid" and not study.get("trials"):
         raise _fail(path, f"sampler {sampler!r} needs trials > 0")
+    if sampler == "grid" and study.get("trials"):
+        raise _fail(path, "trials is for the tpe and random samplers; the grid runs one trial "
+                          "per point")
     return StudyDef(name=path.stem, path=path, agent=agent, env=study["env"],
                     steps=study["steps"], seeds=study.get("seeds", 1), sampler=sampler,
                     trials=study.get("trials", 0), epsilon=float(study.get("epsilon", 0.05)),

@@ -99,6 +99,8 @@ def test_interrupted_study_resumes_to_completion(in_tmp, monkeypatch):
      "steps must be an integer"),
     ('[study]\nagent = "ppo"\nenv = "cartpole"\nsteps = 10\nworkers = 2\n[space.lr]\n'
      'values = [1e-3]\n', "unknown [study] key(s) ['workers']"),
+    ('[study]\nagent = "ppo"\nenv = "cartpole"\nsteps = 10\ntrials = 2\n[space.lr]\n'
+     'values = [1e-3]\n', "the grid runs one trial per point"),
 ])
 def test_malformed_study_files(tmp_path, text, message):
     with pytest.raises(UsageError, match=None) as err:
