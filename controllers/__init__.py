@@ -12,10 +12,12 @@ from typing import Any
 import gymnasium as gym
 
 from controllers.cartpole_rule import CartPoleRuleController
+from controllers.drone_pid import DronePIDController
 from safedrl.errors import UsageError
 
 CONTROLLERS: dict[str, type] = {
     "cartpole-rule": CartPoleRuleController,
+    "drone-pid": DronePIDController,
 }
 
 GENERIC = ("rule", "mpc")

@@ -18,6 +18,8 @@ from safedrl.safety import CostWrapper
 ENVS: dict[str, tuple[str, str, dict[str, Any]]] = {
     "cartpole": ("safedrl/CartPoleSafe-v0", "envs.cartpole:CartPoleSafeEnv",
                  {"max_episode_steps": 500, "reward_threshold": 475.0}),
+    "drone": ("safedrl/DroneHover-v0", "envs.drone:DroneHoverEnv",
+              {"max_episode_steps": 150, "reward_threshold": -30.0}),
 }
 
 OWN_IDS = {env_id for env_id, _, _ in ENVS.values()}
