@@ -11,11 +11,13 @@ from typing import Any
 
 import gymnasium as gym
 
+from controllers.arm_rule import ArmRuleController
 from controllers.cartpole_rule import CartPoleRuleController
 from controllers.drone_pid import DronePIDController
 from safedrl.errors import UsageError
 
 CONTROLLERS: dict[str, type] = {
+    "arm-rule": ArmRuleController,
     "cartpole-rule": CartPoleRuleController,
     "drone-pid": DronePIDController,
 }

@@ -18,6 +18,8 @@ from safedrl.safety import CostWrapper
 ENVS: dict[str, tuple[str, str, dict[str, Any]]] = {
     "cartpole": ("safedrl/CartPoleSafe-v0", "envs.cartpole:CartPoleSafeEnv",
                  {"max_episode_steps": 500, "reward_threshold": 475.0}),
+    "arm": ("safedrl/PlanarArm-v0", "envs.arm:ArmEnv",
+            {"max_episode_steps": 200, "reward_threshold": 15.0}),
     "drone": ("safedrl/DroneHover-v0", "envs.drone:DroneHoverEnv",
               {"max_episode_steps": 150, "reward_threshold": -30.0}),
 }
