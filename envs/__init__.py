@@ -22,6 +22,24 @@ ENVS: dict[str, tuple[str, str, dict[str, Any]]] = {
             {"max_episode_steps": 200, "reward_threshold": 15.0}),
     "drone": ("safedrl/DroneHover-v0", "envs.drone:DroneHoverEnv",
               {"max_episode_steps": 150, "reward_threshold": -30.0}),
+    # highway-env's scenarios; envs/highway.py gives each reward_threshold's reasoning
+    "highway": ("safedrl/Highway-v0", "envs.highway:SafeHighwayEnv",
+                {"reward_threshold": 20.0}),
+    "highway-continuous": ("safedrl/HighwayContinuous-v0",
+                           "envs.highway:SafeHighwayContinuousEnv", {"reward_threshold": 105.0}),
+    "merge": ("safedrl/Merge-v0", "envs.highway:SafeMergeEnv", {"reward_threshold": 11.0}),
+    "merge-continuous": ("safedrl/MergeContinuous-v0", "envs.highway:SafeMergeContinuousEnv",
+                         {"reward_threshold": 56.0}),
+    "intersection": ("safedrl/Intersection-v0", "envs.highway:SafeIntersectionEnv",
+                     {"reward_threshold": 2.9}),
+    "intersection-continuous": ("safedrl/IntersectionContinuous-v0",
+                                "envs.highway:SafeIntersectionContinuousEnv",
+                                {"reward_threshold": 15.0}),
+    "roundabout": ("safedrl/Roundabout-v0", "envs.highway:SafeRoundaboutEnv",
+                   {"reward_threshold": 8.6}),
+    "roundabout-continuous": ("safedrl/RoundaboutContinuous-v0",
+                              "envs.highway:SafeRoundaboutContinuousEnv",
+                              {"reward_threshold": 44.0}),
 }
 
 OWN_IDS = {env_id for env_id, _, _ in ENVS.values()}
