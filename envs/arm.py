@@ -55,11 +55,11 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import pybullet as p
 from gymnasium import spaces
 from scipy import ndimage
 
 from envs.arm_geometry import JointGrid, chain_points, disc_clearance, two_link_ik
+from envs.quiet_pybullet import p
 
 LENGTHS = {2: (0.5, 0.4), 3: (0.4, 0.3, 0.25)}
 LINK_RADIUS = 0.025  # m: the capsule half-thickness

@@ -36,10 +36,10 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import pybullet as p
 import pybullet_data
 
 from envs import crazyflie as cf
+from envs.quiet_pybullet import p
 
 COLLISION_REWARD = -1000.0
 

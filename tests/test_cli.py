@@ -154,4 +154,14 @@ def test_console_script_prints_no_traceback(in_tmp):
     proc = subprocess.run([*cmd, "train", "nope", "cartpole", "--steps", "1"],
                           capture_output=True, text=True, env={**os.environ})
     assert proc.returncode == 2
-    assert proc.stderr.strip() == ("safedrl: error: unknown agent 'nope'; allowed: dqn, ppo")
+    from safedrl.agents import AGENTS
+
+    assert proc.stderr.strip() == ("safedrl: error: unknown agent 'nope'; allowed: "
+                                   + ", ".join(AGENTS))
+    # A PyBullet world's import banner must not add a line of its own.
+    proc = subprocess.run([*cmd, "train", "dqn", "drone", "--steps", "1"],
+                          capture_output=True, text=True, env={**os.environ})
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "safedrl: error: dqn needs a discrete action space, got Box(-1.0, 1.0, (4,), float32) "
+        "(env drone)"]
