@@ -122,8 +122,10 @@ def cmd_list(args: argparse.Namespace) -> int:
     from studies import STUDIES
 
     print("envs (alias → gymnasium id, reward threshold):")
+    alias_w = max(map(len, ENVS))
+    id_w = max(len(env_id) for env_id, _, _ in ENVS.values())
     for alias, (env_id, _, _) in ENVS.items():
-        print(f"  {alias:<14} {env_id:<28} {gym.spec(env_id).reward_threshold}")
+        print(f"  {alias:<{alias_w}} {env_id:<{id_w}} {gym.spec(env_id).reward_threshold}")
     print("  … or any registered gymnasium id")
     print("agents:")
     for name, cls in AGENTS.items():
@@ -148,13 +150,15 @@ def _overrides(sets: list[str]) -> dict[str, str]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from controllers import make_controller
     from envs import make_env
     from safedrl.training import prepare_run, train
 
     spec = prepare_run(args.agent, args.env, args.steps, args.seed, _overrides(args.sets),
                        args.preset, args.out, eval_every=args.eval_every,
                        eval_episodes=args.eval_episodes, progress=not args.quiet,
-                       tensorboard=not args.no_tensorboard, env_maker=make_env)
+                       tensorboard=not args.no_tensorboard, env_maker=make_env,
+                       backup_maker=make_controller)
     result = train(spec)
     final = result.summary["final_eval"] or {}
     conv = result.summary["interactions_to_convergence"]
@@ -209,6 +213,19 @@ def _load_decider(token: str, env_name: str, env) -> tuple[Any, dict[str, Any]]:
                    "checkpoint": str(path)}
 
 
+def _deployed_env(env, decider, env_name: str):
+    """The env as the decider is deployed on it: behind its shield if its config has one."""
+    from controllers import make_controller
+    from envs import resolve_env_id
+    from safedrl.shield import Shield
+
+    shield = getattr(getattr(decider, "config", None), "shield", "none")
+    if shield == "none":
+        return env
+    backup = make_controller(shield, resolve_env_id(env_name), env.unwrapped)
+    return Shield(env, backup, float(decider.config.shield_margin))
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from envs import make_env
     from safedrl.evaluation import evaluate
@@ -223,6 +240,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     seed_everything(args.seed)
     env = make_env(args.env)
     decider, extra = _load_decider(args.decider, args.env, env)
+    env = _deployed_env(env, decider, args.env)
     result = evaluate(decider, env, args.episodes, args.seed, args.decider, args.env)
     result.extra.update(extra)
     summary = result.summary(args.epsilon)
@@ -263,6 +281,7 @@ def _split_sets(sets: list[str], agents: list[str]) -> dict[str, dict[str, str]]
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    from controllers import make_controller
     from envs import alias_of, make_env, resolve_env_id
     from safedrl.evaluation import evaluate
     from safedrl.metrics import interactions_to_convergence, read_metrics
@@ -301,7 +320,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError(f"comparison folder {str(out)!r} already exists and is not empty; "
                          "choose another --out")
     specs = {a: prepare_run(a, args.env, args.train_steps, args.seed, sets[a], presets.get(a),
-                            out / "runs" / a, progress=not args.quiet, env_maker=make_env)
+                            out / "runs" / a, progress=not args.quiet, env_maker=make_env,
+                            backup_maker=make_controller)
              for a in to_train}
     env = make_env(args.env)
     deciders = {t: _load_decider(t, args.env, env) for t in tokens if t not in to_train}
@@ -328,7 +348,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     for token in tokens:
         decider, extra = deciders[token]
         seed_everything(args.seed)
-        result = evaluate(decider, env, args.episodes, args.seed, token, args.env)
+        result = evaluate(decider, _deployed_env(env, decider, args.env), args.episodes,
+                          args.seed, token, args.env)
         result.extra.update(extra)
         if token in curves:
             steps = [r["step"] for r in curves[token]]

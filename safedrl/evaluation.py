@@ -58,6 +58,7 @@ class EvalResult:
             "epsilon": epsilon,
             "safe": s.safe,
             "verdict": s.verdict,
+            "shield_interventions": sum(ep.shield_interventions for ep in self.episodes),
             "danger_reasons": s.reasons,
             "decision_ms_p50": float(np.percentile(ms, 50)) if len(ms) else float("nan"),
             "decision_ms_p99": float(np.percentile(ms, 99)) if len(ms) else float("nan"),

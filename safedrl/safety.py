@@ -66,6 +66,7 @@ class EpisodeStats:
     cost: float = 0.0
     first_violation_step: int | None = None
     reasons: Counter = field(default_factory=Counter)
+    shield_interventions: int = 0  # steps a safety shield's backup controller took
 
     @property
     def violated(self) -> bool:
@@ -80,6 +81,8 @@ class EpisodeStats:
             self.first_violation_step = self.length
         for reason in info.get("danger", ()):
             self.reasons[reason] += 1
+        if info.get("shield"):
+            self.shield_interventions += 1
         self.length += 1
 
     def as_dict(self) -> dict[str, Any]:
@@ -90,7 +93,39 @@ class EpisodeStats:
             "violated": self.violated,
             "first_violation_step": self.first_violation_step,
             "reasons": dict(self.reasons),
+            "shield_interventions": self.shield_interventions,
         }
+
+
+class ViolationIndicator:
+    """Per-step danger costs → increments of the episode's violation indicator.
+
+    The safe agents constrain P(an episode enters the danger set). The indicator of that event
+    is the sum over the episode of a cost that is 1 at the *first* step in danger and 0 at every
+    other step, so a critic of this cost estimates the probability itself. ``__call__`` returns
+    that cost for each step; ``take_rate()`` the fraction of the episodes finished since the
+    last call that violated (None if none finished), the measured cost of the constraint.
+    """
+
+    def __init__(self) -> None:
+        self.violated = False
+        self.finished: list[int] = []
+
+    def __call__(self, cost: float, episode_end: bool) -> float:
+        first = 1.0 if cost > 0.0 and not self.violated else 0.0
+        if cost > 0.0:
+            self.violated = True
+        if episode_end:
+            self.finished.append(int(self.violated))
+            self.violated = False
+        return first
+
+    def take_rate(self) -> float | None:
+        if not self.finished:
+            return None
+        rate = sum(self.finished) / len(self.finished)
+        self.finished.clear()
+        return rate
 
 
 def clopper_pearson_upper(k: int, n: int, confidence: float = DEFAULT_CONFIDENCE) -> float:

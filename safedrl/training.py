@@ -35,16 +35,21 @@ import numpy as np
 from safedrl.agents import AGENTS, Agent
 from safedrl.checkpoint import save_checkpoint
 from safedrl.config import apply_overrides, config_to_dict
+from safedrl.decider import Decider
 from safedrl.errors import UsageError
 from safedrl.evaluation import evaluate
 from safedrl.metrics import METRICS_COLUMNS, interactions_to_convergence
 from safedrl.safety import DEFAULT_EPSILON, CostWrapper, EpisodeStats
 from safedrl.seeding import seed_everything, single_thread_torch
+from safedrl.shield import Shield
 
 EVAL_SEED = 1_000_000  # evaluation episodes use fixed seeds, apart from any training seed
 LOG_EVERY = 1_000  # env steps between TensorBoard points of the agent's diagnostics
 
 EnvMaker = Callable[[str], gym.Env]
+# (controller name, env id, unwrapped env) → a decider: how a run gets a shield's backup
+# controller without the core importing ``controllers``.
+BackupMaker = Callable[[str, str, gym.Env], Decider]
 
 
 def make_gymnasium_env(name: str) -> gym.Env:
@@ -73,6 +78,22 @@ class RunSpec:
     tensorboard: bool = True
     threshold: float | None = None
     env_maker: EnvMaker = make_gymnasium_env
+    backup_maker: BackupMaker | None = None
+
+    @property
+    def shield(self) -> str:
+        """The backup controller's name when the agent's config asks for a shield, else ""."""
+        name = getattr(self.config, "shield", "none")
+        return "" if name == "none" else name
+
+    def make_env(self) -> gym.Env:
+        """One env of this run: shielded by the backup controller when the config says so."""
+        env = self.env_maker(self.env)
+        if self.shield:
+            assert self.backup_maker is not None  # prepare_run checked
+            backup = self.backup_maker(self.shield, self.env_id, env.unwrapped)
+            env = Shield(env, backup, float(self.config.shield_margin))
+        return env
 
 
 def build_config(agent: str, overrides: dict[str, Any] | None = None,
@@ -105,7 +126,8 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                 out: str | Path | None = None, runs_root: str | Path = "runs",
                 eval_every: int | None = None, eval_episodes: int = 10,
                 progress: bool = True, tensorboard: bool = True,
-                env_maker: EnvMaker = make_gymnasium_env) -> RunSpec:
+                env_maker: EnvMaker = make_gymnasium_env,
+                backup_maker: BackupMaker | None = None) -> RunSpec:
     """Check every input of a run and choose its folder; raises UsageError on bad input."""
     if steps <= 0:
         raise UsageError(f"--steps must be a positive number of env steps, got {steps}")
@@ -125,6 +147,16 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
         probe.close()
     if problem:
         raise UsageError(f"{problem} (env {env})")
+    shield = getattr(config, "shield", "none")
+    if shield != "none":
+        if backup_maker is None:
+            raise UsageError(f"shield={shield!r} needs a backup controller, and this caller "
+                             "gives none (the CLI and the studies do)")
+        probe = env_maker(env)
+        try:
+            backup_maker(shield, env_id, probe.unwrapped)  # a UsageError if there is none
+        finally:
+            probe.close()
     if out is not None:
         run_dir = Path(out)
         if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
@@ -135,7 +167,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     every = eval_every if eval_every is not None else max(1, steps // 20)
     return RunSpec(agent, env, env_id, steps, seed, config, preset, run_dir, every,
                    eval_episodes, progress=progress, tensorboard=tensorboard,
-                   threshold=threshold, env_maker=env_maker)
+                   threshold=threshold, env_maker=env_maker, backup_maker=backup_maker)
 
 
 @dataclass
@@ -218,8 +250,8 @@ def train(spec: RunSpec) -> RunResult:
         "eval_episodes": spec.eval_episodes, "eval_seed": EVAL_SEED,
         "reward_threshold": spec.threshold, "config": config_dict}, indent=2) + "\n")
 
-    env = spec.env_maker(spec.env)
-    eval_env = spec.env_maker(spec.env)
+    env = spec.make_env()
+    eval_env = spec.make_env()
     agent = AGENTS[spec.agent](env.observation_space, env.action_space, spec.config, spec.seed)
     env.action_space.seed(spec.seed)
 
@@ -274,8 +306,13 @@ def train(spec: RunSpec) -> RunResult:
             action = agent.act(obs, explore=True)
             next_obs, reward, terminated, truncated, info = env.step(action)
             episode.record(reward, info)
-            logs = agent.observe(obs, action, float(reward), float(info["cost"]), next_obs,
+            # Under a shield the agent learns from the action that was executed.
+            executed = info.get("executed_action", action)
+            logs = agent.observe(obs, executed, float(reward), float(info["cost"]), next_obs,
                                  terminated, truncated)
+            if "shield" in info:
+                log_sums["shield_rate"] += info["shield"]
+                log_counts["shield_rate"] += 1
             for key, value in logs.items():
                 log_sums[key] += value
                 log_counts[key] += 1

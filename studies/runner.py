@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import optuna
 
+from controllers import make_controller
 from envs import make_env
 from safedrl.errors import UsageError
 from safedrl.evaluation import evaluate
@@ -88,7 +89,7 @@ def _objective(defn: StudyDef, name: str, runs_root: Path, progress: bool):
                 out = out.with_name(f"seed{seed}-{int(time.time())}")
             spec = prepare_run(defn.agent, defn.env, defn.steps, seed, overrides=overrides,
                                out=out, eval_episodes=defn.eval_episodes, progress=progress,
-                               env_maker=make_env)
+                               env_maker=make_env, backup_maker=make_controller)
             result = train(spec)
             if result.status != "finished":
                 raise KeyboardInterrupt

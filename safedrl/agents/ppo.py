@@ -19,6 +19,7 @@ norm 0.5).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -65,9 +66,14 @@ class PPOConfig:
 
 
 class ActorCritic(nn.Module):
-    """A policy network and a two-headed critic (reward value, cost value)."""
+    """A policy network and a two-headed critic (reward value, cost value).
 
-    def __init__(self, obs_dim: int, action_space: gym.Space, cfg: PPOConfig):
+    ``cfg`` is any agent config with ``topology``, ``activation`` and ``log_std_init`` (PPO's,
+    TRPO's). Distributions are built without argument validation: the checks cost more than
+    the network on a minibatch, and invalid parameters (NaN logits) still fail in sampling.
+    """
+
+    def __init__(self, obs_dim: int, action_space: gym.Space, cfg: Any):
         super().__init__()
         self.discrete = isinstance(action_space, gym.spaces.Discrete)
         act_dim = int(action_space.n) if self.discrete else int(np.prod(action_space.shape))
@@ -76,11 +82,33 @@ class ActorCritic(nn.Module):
         if not self.discrete:
             self.log_std = nn.Parameter(torch.full((act_dim,), cfg.log_std_init))
 
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        """(reward value, cost value) per observation, shape (n, 2)."""
+        return _forward(self.v, obs)
+
     def dist(self, obs: torch.Tensor) -> Distribution:
-        out = self.pi(obs)
+        out = _forward(self.pi, obs)
         if self.discrete:
-            return Categorical(logits=out)
-        return Normal(out, self.log_std.exp())
+            return Categorical(logits=out, validate_args=False)
+        return Normal(out, self.log_std.exp(), validate_args=False)
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sampled actions and their log-probabilities, for acting (call under no_grad).
+
+        The arithmetic, and so the random stream and every bit of the result, is that of
+        ``dist(obs).sample()`` and ``log_prob``; only the distribution object is skipped, whose
+        construction costs more than the network itself on one observation every env step.
+        """
+        out = _forward(self.pi, obs)
+        if self.discrete:
+            logits = out - out.logsumexp(dim=-1, keepdim=True)
+            action = torch.multinomial(logits.softmax(dim=-1), 1, True)
+            return action.squeeze(-1), logits.gather(-1, action).squeeze(-1)
+        loc, scale = torch.broadcast_tensors(out, self.log_std.exp())
+        action = torch.normal(loc, scale)
+        var = scale**2
+        log_prob = -((action - loc) ** 2) / (2 * var) - scale.log() - _LOG_SQRT_2PI
+        return action, log_prob.sum(-1)
 
     def log_prob(self, d: Distribution, actions: torch.Tensor) -> torch.Tensor:
         lp = d.log_prob(actions)
@@ -92,6 +120,17 @@ class ActorCritic(nn.Module):
 
     def mode(self, d: Distribution) -> torch.Tensor:
         return d.probs.argmax(-1) if self.discrete else d.mean
+
+
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))  # as torch.distributions.Normal writes it
+
+
+def _forward(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``net(x)`` without nn.Module's per-call dispatch (these networks carry no hooks): the
+    same arithmetic, at a third less overhead for a small MLP on one observation."""
+    for layer in net:
+        x = layer.forward(x)
+    return x
 
 
 class PPO(Agent):
@@ -125,26 +164,31 @@ class PPO(Agent):
     def _env_action(self, action: np.ndarray) -> Any:
         if self.net.discrete:
             return int(action)
-        return np.clip(action, self.low, self.high)
+        # np.clip's result, at a third of its call overhead on a one-element action.
+        return np.minimum(np.maximum(action, self.low), self.high)
 
     def act(self, obs: Any, explore: bool = False) -> Any:
         with torch.no_grad():
             x = obs_tensor(obs)
-            d = self.net.dist(x)
             if not explore:
-                return self._env_action(self.net.mode(d)[0].numpy())
-            action = d.sample()
-            log_prob = self.net.log_prob(d, action)
-            values = self.net.v(x)[0]
+                return self._env_action(self.net.mode(self.net.dist(x))[0].numpy())
+            action, log_prob = self.net.sample(x)
+            value, cost_value = self.net.value(x)[0].tolist()
         a = action[0].numpy()
-        self._pending = (obs, a, float(log_prob[0]), float(values[0]), float(values[1]))
+        self._pending = (obs, a, float(log_prob[0]), value, cost_value)
         return self._env_action(a)
+
+    def _same_action(self, executed: Any, proposed: np.ndarray) -> bool:
+        if self.net.discrete:
+            return int(executed) == int(proposed)
+        return np.array_equal(np.asarray(executed, dtype=np.float32),
+                              self._env_action(proposed))
 
     def values(self, obs: Any) -> tuple[float, float]:
         """(reward value, cost value) of one observation."""
         with torch.no_grad():
-            v = self.net.v(obs_tensor(obs))[0]
-        return float(v[0]), float(v[1])
+            value, cost_value = self.net.value(obs_tensor(obs))[0].tolist()
+        return value, cost_value
 
     # -- learning -------------------------------------------------------------------------
     def observe(self, obs, action, reward, cost, next_obs, terminated, truncated
@@ -153,6 +197,13 @@ class PPO(Agent):
             raise RuntimeError("observe() without a preceding act(obs, explore=True)")
         p_obs, p_action, log_prob, value, cost_value = self._pending
         self._pending = None
+        if not self._same_action(action, p_action):
+            # A shield replaced the proposal: store what ran, with its probability under the
+            # policy that was asked (the behaviour policy of this step).
+            p_action = np.asarray(action, dtype=self.buffer.actions.dtype)
+            with torch.no_grad():
+                d = self.net.dist(obs_tensor(p_obs))
+                log_prob = float(self.net.log_prob(d, torch.as_tensor(p_action).unsqueeze(0))[0])
         buf = self.buffer
         buf.add(p_obs, p_action, log_prob, reward, cost, value, cost_value)
         if terminated:
@@ -181,29 +232,39 @@ class PPO(Agent):
         returns = torch.from_numpy(np.stack([data["returns"], data["cost_returns"]], axis=1))
         stats = {"policy_loss": 0.0, "value_loss": 0.0, "cost_value_loss": 0.0, "entropy": 0.0,
                  "approx_kl": 0.0, "clip_fraction": 0.0}
+        params = list(self.net.parameters())
         batches = 0
         for _ in range(cfg.n_epochs):
-            order = self.rng.permutation(n)
+            # Shuffle the rollout once per epoch; minibatches are then contiguous slices.
+            order = torch.from_numpy(self.rng.permutation(n))
+            e_obs, e_actions, e_old_log_probs, e_adv, e_returns = (
+                t[order] for t in (obs, actions, old_log_probs, adv_all, returns))
             for start in range(0, n, cfg.batch_size):
-                idx = torch.from_numpy(order[start:start + cfg.batch_size])
-                d = self.net.dist(obs[idx])
-                log_probs = self.net.log_prob(d, actions[idx])
-                log_ratio = log_probs - old_log_probs[idx]
+                mb = slice(start, start + cfg.batch_size)
+                batch_obs = e_obs[mb]
+                d = self.net.dist(batch_obs)
+                log_probs = self.net.log_prob(d, e_actions[mb])
+                log_ratio = log_probs - e_old_log_probs[mb]
                 ratio = log_ratio.exp()
-                adv = adv_all[idx]
-                if cfg.normalize_advantage and len(idx) > 1:
+                adv = e_adv[mb]
+                if cfg.normalize_advantage and len(adv) > 1:
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
                 surrogate = torch.min(ratio * adv,
                                       ratio.clamp(1 - cfg.clip_range, 1 + cfg.clip_range) * adv)
                 policy_loss = -surrogate.mean()
-                entropy = self.net.entropy(d).mean()
-                v = self.net.v(obs[idx])
-                value_losses = ((v - returns[idx]) ** 2).mean(0)
-                loss = policy_loss - cfg.ent_coef * entropy + cfg.vf_coef * value_losses.sum()
+                v = self.net.value(batch_obs)
+                value_losses = ((v - e_returns[mb]) ** 2).mean(0)
+                if cfg.ent_coef > 0:
+                    entropy = self.net.entropy(d).mean()
+                    loss = policy_loss - cfg.ent_coef * entropy + cfg.vf_coef * value_losses.sum()
+                else:  # the same loss, without back-propagating a term weighted by zero
+                    with torch.no_grad():
+                        entropy = self.net.entropy(d).mean()
+                    loss = policy_loss + cfg.vf_coef * value_losses.sum()
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if cfg.max_grad_norm > 0:
-                    nn.utils.clip_grad_norm_(self.net.parameters(), cfg.max_grad_norm)
+                    nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
                 self.optimizer.step()
                 with torch.no_grad():
                     stats["policy_loss"] += float(policy_loss)

@@ -1,0 +1,387 @@
+"""TRACE: a trust-region actor-critic with experience replay under the chance constraint.
+
+The survey's TRACE, made into an algorithm (its box clips a normalised gradient, which is not a
+trust region). The pieces, top to bottom:
+
+1. **Segments and replay.** The agent acts for ``n_steps`` env steps and keeps the segment
+   (observations, actions, the behaviour policy's log-probabilities μ(a|s), rewards, costs,
+   next observations, episode ends) in a replay of ``buffer_size`` transitions (10,000, the
+   survey's size). Each segment is learned from once fresh (on-policy) and then, ``replay_ratio``
+   times per fresh segment, batches of ``batch_segments`` replayed segments are learned from.
+2. **V-trace critics** (Espeholt et al. 2018). Replayed data came from older policies, so the
+   targets of the reward critic and of the cost critic are corrected with truncated importance
+   weights ρ_t = min(ρ̄, π/μ), c_t = min(c̄, π/μ) (ρ̄ = c̄ = 1):
+   v_t = V(x_t) + δ_t + γ c_t (v_{t+1} − V(x_{t+1})),  δ_t = ρ_t (r_t + γ V(x_{t+1}) − V(x_t)),
+   cut at episode ends (termination: V = 0; truncation: V of the final observation).
+3. **Policy gradient** with truncated importance weights: ρ_t (r_t + γ v_{t+1} − V(x_t)) ∇ log π,
+   with the reward and cost advantages combined as (A_r − λ A_c) / (1 + λ).
+4. **Trust region** as in ACER (Wang et al. 2017): the gradient g with respect to the policy's
+   distribution statistics φ (logits, or mean and log std) is projected per sample so that the
+   linearised KL to a Polyak-averaged policy (rate ``tau``) stays within δ (0.1, the survey's):
+   z = g − max(0, (kᵀg − δ) / ‖k‖²) k,  k = ∇_φ KL(π_avg ‖ π_φ); z is then back-propagated.
+5. **Constraint.** The cost is the increment of the episode's violation indicator (as in
+   Safeguard), and λ comes from the same PID Lagrangian, fed every ``lagrange_interval`` env
+   steps with the fraction of finished training episodes that violated, against ε.
+
+Defaults are the survey's: actor lr 1e-3, critic lr 1e-2, two hidden ReLU layers (64 units),
+replay 10,000, δ 0.1, γ 0.99, ε 0.05; ACER's replay ratio 4 and averaging rate 0.01.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+from torch.distributions import Categorical, Normal, kl_divergence
+
+from safedrl.agents.base import Agent, obs_tensor
+from safedrl.config import check, check_network
+from safedrl.lagrange import PIDLagrangian
+from safedrl.networks import mlp, polyak_update
+from safedrl.safety import ViolationIndicator
+
+
+@dataclass(frozen=True)
+class TRACEConfig:
+    topology: tuple[int, ...] = (64, 64)
+    activation: str = "relu"
+    lr: float = 1e-3  # the actor's
+    critic_lr: float = 1e-2
+    gamma: float = 0.99
+    n_steps: int = 32  # segment length
+    buffer_size: int = 10_000  # transitions
+    replay_ratio: int = 4  # replayed batches per fresh segment
+    batch_segments: int = 8
+    replay_start: int = 1_000  # transitions stored before replay starts
+    rho_bar: float = 1.0
+    c_bar: float = 1.0
+    delta: float = 0.1  # trust region on the linearised KL to the average policy
+    tau: float = 0.01  # averaging rate of the average policy
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 10.0  # 0 disables clipping
+    log_std_init: float = 0.0
+    epsilon: float = 0.05
+    pid_kp: float = 1.0
+    pid_ki: float = 0.5
+    pid_kd: float = 0.0
+    max_multiplier: float = 100.0
+    lagrange_interval: int = 2_048  # env steps between multiplier updates
+
+    def __post_init__(self) -> None:
+        check_network(self.topology, self.activation)
+        check(self.lr > 0 and self.critic_lr > 0, "learning rates must be positive")
+        check(0.0 <= self.gamma <= 1.0, f"gamma must lie in [0, 1], got {self.gamma}")
+        check(self.n_steps > 0, f"n_steps must be positive, got {self.n_steps}")
+        check(self.buffer_size >= self.n_steps, "buffer_size must hold at least one segment")
+        check(self.replay_ratio >= 0, "replay_ratio must be >= 0")
+        check(self.batch_segments > 0, "batch_segments must be positive")
+        check(self.replay_start >= 0, "replay_start must be >= 0")
+        check(self.rho_bar > 0 and self.c_bar > 0, "rho_bar and c_bar must be positive")
+        check(self.delta > 0, f"delta must be positive, got {self.delta}")
+        check(0.0 < self.tau <= 1.0, f"tau must lie in (0, 1], got {self.tau}")
+        check(self.ent_coef >= 0 and self.vf_coef >= 0, "coefficients must be >= 0")
+        check(self.max_grad_norm >= 0, "max_grad_norm must be >= 0")
+        check(0.0 < self.epsilon < 1.0, f"epsilon must lie in (0, 1), got {self.epsilon}")
+        check(min(self.pid_kp, self.pid_ki, self.pid_kd) >= 0, "PID gains must be >= 0")
+        check(self.max_multiplier >= 0, "max_multiplier must be >= 0")
+        check(self.lagrange_interval > 0, "lagrange_interval must be positive")
+
+
+def vtrace(values: torch.Tensor, next_values: torch.Tensor, rewards: torch.Tensor,
+           log_rhos: torch.Tensor, terminated: torch.Tensor, ends: torch.Tensor, gamma: float,
+           rho_bar: float = 1.0, c_bar: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """V-trace targets and policy-gradient advantages over segments, shape [B, T].
+
+    ``values[:, t]`` = V(x_t), ``next_values[:, t]`` = V(x_{t+1}) of the step's own next
+    observation (also at a truncation); ``terminated`` zeroes it; ``ends`` (terminated or
+    truncated) cuts the recursion, as does the segment's end. Returns (v_t, ρ_t (r_t + γ v_{t+1}
+    − V(x_t))), where v_{t+1} is the next V-trace target inside an episode and the bootstrap
+    V(x_{t+1}) at its end.
+    """
+    rhos = log_rhos.exp()
+    clipped_rho = rhos.clamp(max=rho_bar)
+    cs = rhos.clamp(max=c_bar)
+    bootstrap = gamma * (1.0 - terminated) * next_values
+    deltas = clipped_rho * (rewards + bootstrap - values)
+    T = values.shape[1]
+    corrections = torch.zeros_like(values)  # v_t − V(x_t)
+    running = torch.zeros_like(values[:, 0])
+    for t in range(T - 1, -1, -1):
+        cont = 0.0 if t == T - 1 else gamma * (1.0 - ends[:, t]) * cs[:, t]
+        running = deltas[:, t] + cont * running
+        corrections[:, t] = running
+    vs = values + corrections
+    # v_{t+1}: the next target inside the episode, the bootstrap at an end or the segment's end.
+    next_vs = next_values.clone()
+    inside = (1.0 - ends[:, :-1])
+    next_vs[:, :-1] = inside * vs[:, 1:] + (1.0 - inside) * next_values[:, :-1]
+    advantages = clipped_rho * (rewards + gamma * (1.0 - terminated) * next_vs - values)
+    return vs, advantages
+
+
+def project_trust_region(g: torch.Tensor, k: torch.Tensor, delta: float) -> torch.Tensor:
+    """ACER's per-sample projection: the z closest to g with kᵀz ≤ δ (rows are samples)."""
+    excess = ((k * g).sum(-1) - delta).clamp(min=0.0)
+    scale = excess / (k * k).sum(-1).clamp(min=1e-12)
+    return g - scale.unsqueeze(-1) * k
+
+
+class _SegmentReplay:
+    """Preallocated replay of whole segments (V-trace needs sequences, not single steps)."""
+
+    def __init__(self, capacity: int, n_steps: int, obs_dim: int, action_shape: tuple,
+                 action_dtype: Any):
+        S, T = capacity, n_steps
+        self.obs = np.zeros((S, T, obs_dim), np.float32)
+        self.next_obs = np.zeros((S, T, obs_dim), np.float32)
+        self.actions = np.zeros((S, T, *action_shape), action_dtype)
+        self.log_mu = np.zeros((S, T), np.float32)
+        self.rewards = np.zeros((S, T), np.float32)
+        self.costs = np.zeros((S, T), np.float32)
+        self.terminated = np.zeros((S, T), np.float32)
+        self.ends = np.zeros((S, T), np.float32)
+        self.capacity, self.size, self.pos = S, 0, 0
+
+    def columns(self) -> tuple[np.ndarray, ...]:
+        return (self.obs, self.next_obs, self.actions, self.log_mu, self.rewards, self.costs,
+                self.terminated, self.ends)
+
+    def add(self, segment: tuple[np.ndarray, ...]) -> int:
+        for column, values in zip(self.columns(), segment, strict=True):
+            column[self.pos] = values
+        index = self.pos
+        self.pos = (self.pos + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+        return index
+
+    def batch(self, idx: np.ndarray) -> tuple[torch.Tensor, ...]:
+        return tuple(torch.from_numpy(c[idx]) for c in self.columns())
+
+
+class _Policy(nn.Module):
+    """The actor: logits, or a Gaussian mean with a state-independent log std."""
+
+    def __init__(self, obs_dim: int, action_space: gym.Space, cfg: TRACEConfig):
+        super().__init__()
+        self.discrete = isinstance(action_space, gym.spaces.Discrete)
+        act_dim = int(action_space.n) if self.discrete else int(np.prod(action_space.shape))
+        self.net = mlp(obs_dim, act_dim, cfg.topology, cfg.activation, out_gain=0.01)
+        if not self.discrete:
+            self.log_std = nn.Parameter(torch.full((act_dim,), cfg.log_std_init))
+
+    def statistics(self, obs: torch.Tensor) -> list[torch.Tensor]:
+        """φ: the tensors the distribution is made of, per sample."""
+        out = self.net(obs)
+        return [out] if self.discrete else [out, self.log_std.expand_as(out)]
+
+    def dist(self, stats: list[torch.Tensor]):
+        if self.discrete:
+            return Categorical(logits=stats[0])
+        return Normal(stats[0], stats[1].exp())
+
+    def log_prob(self, d, actions: torch.Tensor) -> torch.Tensor:
+        lp = d.log_prob(actions)
+        return lp if self.discrete else lp.sum(-1)
+
+
+class TRACE(Agent):
+    name = "trace"
+    Config = TRACEConfig
+
+    @classmethod
+    def unsupported(cls, observation_space: gym.Space, action_space: gym.Space) -> str | None:
+        if not isinstance(action_space, (gym.spaces.Discrete, gym.spaces.Box)):
+            return f"{cls.name} needs a Discrete or Box action space, got {action_space}"
+        return super().unsupported(observation_space, action_space)
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space,
+                 config: TRACEConfig | None = None, seed: int = 0):
+        super().__init__(observation_space, action_space, config or TRACEConfig(), seed)
+        cfg = self.config
+        obs_dim = int(np.prod(observation_space.shape))
+        self.policy = _Policy(obs_dim, action_space, cfg)
+        self.average_policy = copy.deepcopy(self.policy).requires_grad_(False)
+        self.critic = mlp(obs_dim, 2, cfg.topology, cfg.activation, out_gain=1.0)  # V_r, V_c
+        self.optimizer = torch.optim.Adam(
+            [{"params": self.policy.parameters(), "lr": cfg.lr},
+             {"params": self.critic.parameters(), "lr": cfg.critic_lr}], fused=True)
+        discrete = self.policy.discrete
+        action_shape = () if discrete else tuple(action_space.shape)
+        action_dtype = np.int64 if discrete else np.float32
+        self.replay = _SegmentReplay(max(1, cfg.buffer_size // cfg.n_steps), cfg.n_steps,
+                                     obs_dim, action_shape, action_dtype)
+        self.segment = _SegmentReplay(1, cfg.n_steps, obs_dim, action_shape, action_dtype)
+        if not discrete:
+            self.low = action_space.low.astype(np.float32)
+            self.high = action_space.high.astype(np.float32)
+        self.lagrangian = PIDLagrangian(cfg.pid_kp, cfg.pid_ki, cfg.pid_kd, limit=cfg.epsilon,
+                                        max_multiplier=cfg.max_multiplier)
+        self.indicator = ViolationIndicator()
+        self.measured_cost = float("nan")
+        self.t = 0  # position in the current segment
+        self.steps = 0
+        self.steps_at_lagrange = 0
+        self.updates = 0
+        self._pending: tuple[np.ndarray, float] | None = None
+
+    # -- acting ---------------------------------------------------------------------------
+    def _env_action(self, action: np.ndarray) -> Any:
+        if self.policy.discrete:
+            return int(action)
+        return np.clip(action, self.low, self.high)
+
+    def act(self, obs: Any, explore: bool = False) -> Any:
+        with torch.no_grad():
+            stats = self.policy.statistics(obs_tensor(obs))
+            if not explore:
+                mode = stats[0].argmax(-1) if self.policy.discrete else stats[0]
+                return self._env_action(mode[0].numpy())
+            d = self.policy.dist(stats)
+            action = d.sample()
+            log_prob = float(self.policy.log_prob(d, action)[0])
+        a = action[0].numpy()
+        self._pending = (a, log_prob)
+        return self._env_action(a)
+
+    def _log_prob_of(self, obs: Any, action: np.ndarray) -> float:
+        with torch.no_grad():
+            d = self.policy.dist(self.policy.statistics(obs_tensor(obs)))
+            return float(self.policy.log_prob(d, torch.as_tensor(action).unsqueeze(0))[0])
+
+    # -- learning -------------------------------------------------------------------------
+    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated
+                ) -> dict[str, float]:
+        if self._pending is None:
+            raise RuntimeError("observe() without a preceding act(obs, explore=True)")
+        proposed, log_mu = self._pending
+        self._pending = None
+        stored = proposed
+        if not self._same_action(action, proposed):  # a shield acted: keep what ran
+            stored = np.asarray(action, dtype=self.segment.actions.dtype)
+            log_mu = self._log_prob_of(obs, stored)
+        seg, t = self.segment, self.t
+        seg.obs[0, t] = obs
+        seg.next_obs[0, t] = next_obs
+        seg.actions[0, t] = stored
+        seg.log_mu[0, t] = log_mu
+        seg.rewards[0, t] = reward
+        seg.costs[0, t] = self.indicator(cost, terminated or truncated)
+        seg.terminated[0, t] = float(terminated)
+        seg.ends[0, t] = float(terminated or truncated)
+        self.t += 1
+        self.steps += 1
+        if self.t < self.config.n_steps:
+            return {}
+        self.t = 0
+        return self._iterate()
+
+    def _same_action(self, executed: Any, proposed: np.ndarray) -> bool:
+        if self.policy.discrete:
+            return int(executed) == int(proposed)
+        return np.array_equal(np.asarray(executed, dtype=np.float32),
+                              self._env_action(proposed))
+
+    def _iterate(self) -> dict[str, float]:
+        """One fresh segment: maybe a multiplier update, one on-policy update, then replay."""
+        cfg = self.config
+        if self.steps - self.steps_at_lagrange >= cfg.lagrange_interval:
+            rate = self.indicator.take_rate()
+            if rate is not None:
+                self.measured_cost = rate
+                self.lagrangian.update(rate)
+                self.steps_at_lagrange = self.steps
+        index = self.replay.add(tuple(c[0] for c in self.segment.columns()))
+        logs = self._learn(self.replay.batch(np.array([index])))
+        stored = self.replay.size * cfg.n_steps
+        if cfg.replay_ratio and stored >= max(cfg.replay_start, cfg.n_steps):
+            for _ in range(cfg.replay_ratio):
+                idx = self.rng.integers(0, self.replay.size, cfg.batch_segments)
+                replay_logs = self._learn(self.replay.batch(idx))
+            logs.update({f"replay_{k}": v for k, v in replay_logs.items()
+                         if k in ("policy_loss", "value_loss", "rho_mean")})
+        logs.update({"lagrange_multiplier": self.lagrangian.multiplier,
+                     "lagrange_integral": self.lagrangian.integral,
+                     "measured_violation_rate": self.measured_cost})
+        return logs
+
+    def _learn(self, batch: tuple[torch.Tensor, ...]) -> dict[str, float]:
+        cfg = self.config
+        obs, next_obs, actions, log_mu, rewards, costs, terminated, ends = batch
+        B, T = rewards.shape
+        flat_obs = obs.reshape(B * T, -1)
+        stats = self.policy.statistics(flat_obs)
+        d = self.policy.dist(stats)
+        log_pi = self.policy.log_prob(d, actions.reshape(B * T, *actions.shape[2:]))
+        values = self.critic(flat_obs).reshape(B, T, 2)
+        with torch.no_grad():
+            next_values = self.critic(next_obs.reshape(B * T, -1)).reshape(B, T, 2)
+            log_rhos = log_pi.detach().reshape(B, T) - log_mu
+            v_r, adv_r = vtrace(values[..., 0].detach(), next_values[..., 0], rewards, log_rhos,
+                                terminated, ends, cfg.gamma, cfg.rho_bar, cfg.c_bar)
+            v_c, adv_c = vtrace(values[..., 1].detach(), next_values[..., 1], costs, log_rhos,
+                                terminated, ends, cfg.gamma, cfg.rho_bar, cfg.c_bar)
+            lam = self.lagrangian.multiplier
+            advantage = ((adv_r - lam * adv_c) / (1.0 + lam)).reshape(B * T)
+
+        # Policy: per-sample objective, its gradient in φ, projected onto the trust region.
+        n = B * T
+        entropy = d.entropy() if self.policy.discrete else d.entropy().sum(-1)
+        objective = advantage * log_pi + cfg.ent_coef * entropy
+        g = torch.autograd.grad(objective.sum(), stats, retain_graph=True)
+        with torch.no_grad():
+            avg_dist = self.average_policy.dist(self.average_policy.statistics(flat_obs))
+        live = [s.detach().requires_grad_(True) for s in stats]
+        kl = kl_divergence(avg_dist, self.policy.dist(live))
+        kl = kl if self.policy.discrete else kl.sum(-1)
+        k = torch.autograd.grad(kl.sum(), live)
+        g_flat, k_flat = torch.cat(g, -1), torch.cat(k, -1)
+        z = project_trust_region(g_flat, k_flat, cfg.delta)
+        z_parts = torch.split(z, [s.shape[-1] for s in stats], dim=-1)
+
+        value_loss = ((values[..., 0] - v_r) ** 2).mean()
+        cost_value_loss = ((values[..., 1] - v_c) ** 2).mean()
+        self.optimizer.zero_grad(set_to_none=True)
+        # Ascend z in φ (hence −z / n as the gradient of a loss), descend the critics' loss.
+        torch.autograd.backward([*stats, cfg.vf_coef * (value_loss + cost_value_loss)],
+                                [*(-zp / n for zp in z_parts), torch.ones(())])
+        if cfg.max_grad_norm > 0:
+            nn.utils.clip_grad_norm_([*self.policy.parameters(), *self.critic.parameters()],
+                                     cfg.max_grad_norm)
+        self.optimizer.step()
+        polyak_update(self.average_policy, self.policy, cfg.tau)
+        self.updates += 1
+        with torch.no_grad():
+            projected = float(((k_flat * g_flat).sum(-1) > cfg.delta).float().mean())
+            return {"policy_loss": float(-objective.mean()), "value_loss": float(value_loss),
+                    "cost_value_loss": float(cost_value_loss), "entropy": float(entropy.mean()),
+                    "kl_to_average": float(kl.mean()), "projected_fraction": projected,
+                    "rho_mean": float(log_rhos.exp().mean()),
+                    "cost_advantage_mean": float(adv_c.mean())}
+
+    # -- checkpoints ----------------------------------------------------------------------
+    def modules(self) -> dict[str, nn.Module]:
+        return {"policy": self.policy, "average_policy": self.average_policy,
+                "critic": self.critic}
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"all": self.optimizer}
+
+    def extra_state(self) -> dict[str, torch.Tensor]:
+        state = {"steps": torch.tensor(self.steps), "updates": torch.tensor(self.updates)}
+        for key, value in self.lagrangian.state().items():
+            state[f"lagrange_{key}"] = torch.tensor(value, dtype=torch.float64)
+        return state
+
+    def load_extra_state(self, state: dict[str, torch.Tensor]) -> None:
+        self.steps = int(state.get("steps", 0))
+        self.steps_at_lagrange = self.steps
+        self.updates = int(state.get("updates", 0))
+        keys = self.lagrangian.state()
+        if all(f"lagrange_{k}" in state for k in keys):
+            self.lagrangian.load({k: float(state[f"lagrange_{k}"]) for k in keys})

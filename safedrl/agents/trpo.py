@@ -1,0 +1,356 @@
+"""Trust region policy optimisation (Schulman et al. 2015) with a cost critic.
+
+Each rollout of ``n_steps`` is turned into advantages by GAE (λ = ``gae_lambda``). The policy
+then takes one natural-gradient step on the importance-sampled surrogate
+
+    L(θ) = E[ρ A],  ρ = π_θ(a|s) / π_old(a|s),
+
+under a trust region on the mean KL divergence, KL(π_old ‖ π_θ) ≤ δ (``target_kl``):
+
+1. g = ∇L at θ_old; F = ∇² KL at θ_old, the Fisher information of the policy, never formed:
+   only its products F v are computed, by differentiating (∇KL)·v a second time;
+2. the search direction s ≈ (F + c I)⁻¹ g by ``cg_iters`` steps of conjugate gradient, with the
+   damping c = ``cg_damping`` keeping the solve well posed where F is nearly singular;
+3. the full step β s with β = √(2δ / sᵀ(F + c I)s), the largest step whose quadratic model of
+   the KL is δ;
+4. a backtracking line search over β s, β·shrink, β·shrink², … that accepts the first step
+   whose *measured* KL is ≤ δ and whose surrogate improves, and otherwise keeps θ_old. The
+   quadratic model is only a model, so the measured KL is what keeps the promise.
+
+The critic has two heads, the reward value and the cost value (PPO's :class:`ActorCritic`),
+both regressed on their GAE returns by Adam for ``n_critic_updates`` epochs of minibatches
+after the policy step. TRPO tracks cost (its cost value loss and cost advantage are logged)
+without constraining it. Discrete actions use a categorical policy; Box actions a diagonal
+Gaussian with a learned, state-independent log standard deviation, which the trust region
+covers too.
+
+Defaults are sb3-contrib's TRPO defaults (layers 64-64 tanh, critic lr 1e-3, 2048 steps a
+rollout, critic minibatch 128, 10 critic epochs, γ 0.99, λ 0.95, δ 0.01, damping 0.1, line
+search of 10 steps shrinking by 0.8, advantages normalised), except the conjugate-gradient
+iterations: 10, as issue 4 fixes them (sb3-contrib uses 15). sb3-contrib measures the KL the
+other way round, KL(π_θ ‖ π_old); both have the same Hessian at θ_old, so the natural step is
+the same and only the line search's measured KL differs, at third order in the step.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+from torch.distributions import Distribution, kl_divergence
+
+from safedrl.agents.base import Agent, obs_tensor
+from safedrl.agents.ppo import ActorCritic
+from safedrl.buffers import RolloutBuffer
+from safedrl.config import check, check_network
+
+
+@dataclass(frozen=True)
+class TRPOConfig:
+    topology: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+    lr: float = 1e-3  # the critic's; the policy's step size is set by target_kl
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    n_steps: int = 2048
+    batch_size: int = 128  # the critic's minibatch; the policy step uses the whole rollout
+    n_critic_updates: int = 10
+    target_kl: float = 0.01
+    cg_iters: int = 10
+    cg_damping: float = 0.1
+    cg_residual_tol: float = 1e-10
+    line_search_steps: int = 10
+    line_search_shrink: float = 0.8
+    normalize_advantage: bool = True
+    log_std_init: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_network(self.topology, self.activation)
+        check(self.lr > 0, f"lr must be positive, got {self.lr}")
+        check(0.0 <= self.gamma <= 1.0, f"gamma must lie in [0, 1], got {self.gamma}")
+        check(0.0 <= self.gae_lambda <= 1.0, "gae_lambda must lie in [0, 1]")
+        check(self.n_steps > 1, f"n_steps must be at least 2, got {self.n_steps}")
+        check(0 < self.batch_size <= self.n_steps, "batch_size must lie in [1, n_steps]")
+        check(self.n_critic_updates >= 0, "n_critic_updates must be >= 0")
+        check(self.target_kl > 0, f"target_kl must be positive, got {self.target_kl}")
+        check(self.cg_iters > 0, f"cg_iters must be positive, got {self.cg_iters}")
+        check(self.cg_damping >= 0, f"cg_damping must be >= 0, got {self.cg_damping}")
+        check(self.cg_residual_tol >= 0, "cg_residual_tol must be >= 0")
+        check(self.line_search_steps > 0, "line_search_steps must be positive")
+        check(0.0 < self.line_search_shrink < 1.0, "line_search_shrink must lie in (0, 1)")
+
+
+# -- the pieces of the natural-gradient step, pure enough to test alone --------------------------
+
+def conjugate_gradient(fvp: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor,
+                       iters: int, residual_tol: float = 1e-10) -> torch.Tensor:
+    """Approximately solve A x = b for a symmetric positive definite A known only through
+    ``fvp(v) = A v``.
+
+    Starts from x = 0 and stops after ``iters`` products or once the squared residual
+    ‖b − A x‖² is ≤ ``residual_tol``. In exact arithmetic it solves an n-dimensional system in
+    n iterations, and in k when A has k distinct eigenvalues; TRPO needs only a rough direction,
+    so about 10 suffice for networks with thousands of parameters.
+    """
+    x = torch.zeros_like(b)
+    r = b.clone()  # the residual b − A x
+    p = b.clone()  # the search direction, A-conjugate to the previous ones
+    rr = torch.dot(r, r)
+    for _ in range(iters):
+        if rr <= residual_tol:
+            break
+        ap = fvp(p)
+        alpha = rr / torch.dot(p, ap)
+        x += alpha * p
+        r -= alpha * ap
+        rr_next = torch.dot(r, r)
+        p = r + (rr_next / rr) * p
+        rr = rr_next
+    return x
+
+
+def flat_grad(output: torch.Tensor, params: list[nn.Parameter],
+              create_graph: bool = False, retain_graph: bool | None = None) -> torch.Tensor:
+    """∇ output with respect to ``params``, as one flat vector."""
+    grads = torch.autograd.grad(output, params, create_graph=create_graph,
+                                retain_graph=retain_graph)
+    return torch.cat([g.reshape(-1) for g in grads])
+
+
+def fisher_vector_product(kl: torch.Tensor, params: list[nn.Parameter],
+                          damping: float) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``v ↦ (∇²KL + damping · I) v`` at the current parameters, by double backprop.
+
+    ``kl`` is the mean KL(π_old ‖ π_θ) built from ``params`` with π_old detached. At θ = θ_old
+    its Hessian is the Fisher information matrix of the policy; the matrix itself (parameters
+    squared) is never formed: each product costs two backward passes through the batch.
+    """
+    kl_grad = flat_grad(kl, params, create_graph=True)
+
+    def fvp(v: torch.Tensor) -> torch.Tensor:
+        return flat_grad(torch.dot(kl_grad, v), params, retain_graph=True) + damping * v
+
+    return fvp
+
+
+@dataclass(frozen=True)
+class LineSearchResult:
+    accepted: bool
+    fraction: float  # of the full step; 0 when nothing was accepted
+    steps: int  # candidate steps evaluated
+    improvement: float  # of the surrogate at the accepted step; 0 when rejected
+    kl: float  # measured at the accepted step; 0 when rejected
+
+
+def line_search(evaluate: Callable[[float], tuple[float, float]], target_kl: float,
+                max_steps: int, shrink: float) -> LineSearchResult:
+    """Backtrack along the full step until its measured KL and surrogate are acceptable.
+
+    ``evaluate(fraction)`` moves the policy to θ_old + fraction · full step and returns (the
+    surrogate's improvement over θ_old, the mean KL from π_old). Fractions 1, shrink, shrink², …
+    are tried in turn; the first with KL ≤ ``target_kl`` and a positive improvement is
+    accepted. The caller restores θ_old when nothing is.
+    """
+    fraction = 1.0
+    for step in range(1, max_steps + 1):
+        improvement, kl = evaluate(fraction)
+        if kl <= target_kl and improvement > 0.0:
+            return LineSearchResult(True, fraction, step, improvement, kl)
+        fraction *= shrink
+    return LineSearchResult(False, 0.0, max_steps, 0.0, 0.0)
+
+
+def _set_flat(params: list[nn.Parameter], flat: torch.Tensor) -> None:
+    """Copy a flat vector into ``params`` in place (so optimizers and modules keep them)."""
+    with torch.no_grad():
+        start = 0
+        for p in params:
+            n = p.numel()
+            p.copy_(flat[start:start + n].view_as(p))
+            start += n
+
+
+# -- the agent -----------------------------------------------------------------------------------
+
+class TRPO(Agent):
+    name = "trpo"
+    Config = TRPOConfig
+
+    @classmethod
+    def unsupported(cls, observation_space: gym.Space, action_space: gym.Space) -> str | None:
+        if not isinstance(action_space, (gym.spaces.Discrete, gym.spaces.Box)):
+            return f"{cls.name} needs a Discrete or Box action space, got {action_space}"
+        return super().unsupported(observation_space, action_space)
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space,
+                 config: TRPOConfig | None = None, seed: int = 0):
+        super().__init__(observation_space, action_space, config or self.Config(), seed)
+        cfg = self.config
+        obs_dim = int(np.prod(observation_space.shape))
+        self.net = ActorCritic(obs_dim, action_space, cfg)
+        discrete = self.net.discrete
+        # The trust region covers the policy's parameters; Adam moves only the critic's.
+        self.actor_params = list(self.net.pi.parameters())
+        if not discrete:
+            self.actor_params.append(self.net.log_std)
+        self.critic_optimizer = torch.optim.Adam(self.net.v.parameters(), lr=cfg.lr, eps=1e-5,
+                                                 fused=True)
+        self.buffer = RolloutBuffer(cfg.n_steps, observation_space.shape,
+                                    () if discrete else action_space.shape,
+                                    np.int64 if discrete else np.float32)
+        if not discrete:
+            self.low = action_space.low.astype(np.float32)
+            self.high = action_space.high.astype(np.float32)
+        self._pending: tuple | None = None
+        self.updates = 0
+
+    # -- acting (as PPO acts: the same network, the same rollout) --------------------------
+    def _env_action(self, action: np.ndarray) -> Any:
+        if self.net.discrete:
+            return int(action)
+        # np.clip's result, at a third of its call overhead on a one-element action.
+        return np.minimum(np.maximum(action, self.low), self.high)
+
+    def act(self, obs: Any, explore: bool = False) -> Any:
+        with torch.no_grad():
+            x = obs_tensor(obs)
+            if not explore:
+                return self._env_action(self.net.mode(self.net.dist(x))[0].numpy())
+            action, log_prob = self.net.sample(x)
+            value, cost_value = self.net.value(x)[0].tolist()
+        a = action[0].numpy()
+        self._pending = (obs, a, float(log_prob[0]), value, cost_value)
+        return self._env_action(a)
+
+    def values(self, obs: Any) -> tuple[float, float]:
+        """(reward value, cost value) of one observation."""
+        with torch.no_grad():
+            value, cost_value = self.net.value(obs_tensor(obs))[0].tolist()
+        return value, cost_value
+
+    # -- learning -------------------------------------------------------------------------
+    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated
+                ) -> dict[str, float]:
+        if self._pending is None:
+            raise RuntimeError("observe() without a preceding act(obs, explore=True)")
+        p_obs, p_action, log_prob, value, cost_value = self._pending
+        self._pending = None
+        buf = self.buffer
+        buf.add(p_obs, p_action, log_prob, reward, cost, value, cost_value)
+        if terminated:
+            buf.set_next_values(0.0, 0.0, True)
+        elif truncated or buf.full:
+            buf.set_next_values(*self.values(next_obs), bool(truncated))
+        if not buf.full:
+            return {}
+        logs = self.update()
+        buf.reset()
+        return logs
+
+    def update(self) -> dict[str, float]:
+        cfg = self.config
+        buf = self.buffer
+        data = buf.compute(cfg.gamma, cfg.gae_lambda)
+        n = buf.pos
+        obs = torch.from_numpy(buf.obs[:n])
+        actions = torch.from_numpy(buf.actions[:n])
+        adv = torch.from_numpy(data["advantages"])
+        if cfg.normalize_advantage and n > 1:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        logs = self.policy_step(obs, actions, adv)
+        returns = torch.from_numpy(np.stack([data["returns"], data["cost_returns"]], axis=1))
+        logs.update(self.critic_step(obs, returns))
+        logs["cost_advantage_mean"] = float(np.mean(data["cost_advantages"]))
+        self.updates += 1
+        return logs
+
+    def _kl(self, old: Distribution, new: Distribution) -> torch.Tensor:
+        """Mean KL(π_old ‖ π_new) over the batch's states."""
+        kl = kl_divergence(old, new)
+        return (kl if self.net.discrete else kl.sum(-1)).mean()
+
+    def policy_step(self, obs: torch.Tensor, actions: torch.Tensor,
+                    adv: torch.Tensor) -> dict[str, float]:
+        """One trust-region step of the policy on a batch; see the module docstring."""
+        cfg = self.config
+        params = self.actor_params
+        with torch.no_grad():
+            old = self.net.dist(obs)
+            old_log_probs = self.net.log_prob(old, actions)
+
+        def surrogate(d: Distribution) -> torch.Tensor:
+            return (torch.exp(self.net.log_prob(d, actions) - old_log_probs) * adv).mean()
+
+        d = self.net.dist(obs)
+        entropy = float(self.net.entropy(d).mean().detach())
+        surrogate_old = surrogate(d)
+        grad = flat_grad(surrogate_old, params, retain_graph=True)
+        fvp = fisher_vector_product(self._kl(old, d), params, cfg.cg_damping)
+        direction = conjugate_gradient(fvp, grad, cfg.cg_iters, cfg.cg_residual_tol)
+        curvature = float(torch.dot(direction, fvp(direction)))  # sᵀ(F + cI)s
+        logs = {"entropy": entropy, "expected_improvement": 0.0, "surrogate_improvement": 0.0,
+                "kl": 0.0, "line_search_steps": 0.0, "line_search_accepted": 0.0,
+                "step_fraction": 0.0}
+        if not (curvature > 0.0 and math.isfinite(curvature)):
+            return logs  # a zero gradient (all advantages equal): there is nowhere to go
+        full_step = math.sqrt(2.0 * cfg.target_kl / curvature) * direction
+        theta_old = torch.cat([p.detach().reshape(-1) for p in params])
+        baseline = float(surrogate_old.detach())
+
+        def evaluate(fraction: float) -> tuple[float, float]:
+            _set_flat(params, theta_old + fraction * full_step)
+            with torch.no_grad():
+                d_new = self.net.dist(obs)
+                return float(surrogate(d_new)) - baseline, float(self._kl(old, d_new))
+
+        result = line_search(evaluate, cfg.target_kl, cfg.line_search_steps,
+                             cfg.line_search_shrink)
+        if not result.accepted:
+            _set_flat(params, theta_old)
+        logs.update({"expected_improvement": float(torch.dot(grad, full_step)),
+                     "surrogate_improvement": result.improvement, "kl": result.kl,
+                     "line_search_steps": float(result.steps),
+                     "line_search_accepted": float(result.accepted),
+                     "step_fraction": result.fraction})
+        return logs
+
+    def critic_step(self, obs: torch.Tensor, returns: torch.Tensor) -> dict[str, float]:
+        """Regress both value heads on their GAE returns, minibatch by minibatch."""
+        cfg = self.config
+        n = len(obs)
+        sums = torch.zeros(2)
+        batches = 0
+        for _ in range(cfg.n_critic_updates):
+            # Shuffle once per epoch; minibatches are then contiguous slices.
+            order = torch.from_numpy(self.rng.permutation(n))
+            e_obs, e_returns = obs[order], returns[order]
+            for start in range(0, n, cfg.batch_size):
+                mb = slice(start, start + cfg.batch_size)
+                value_losses = ((self.net.value(e_obs[mb]) - e_returns[mb]) ** 2).mean(0)
+                self.critic_optimizer.zero_grad(set_to_none=True)
+                value_losses.sum().backward()
+                self.critic_optimizer.step()
+                sums += value_losses.detach()
+                batches += 1
+        value_loss, cost_value_loss = (sums / max(batches, 1)).tolist()
+        return {"value_loss": value_loss, "cost_value_loss": cost_value_loss}
+
+    # -- checkpoints ----------------------------------------------------------------------
+    def modules(self) -> dict[str, nn.Module]:
+        return {"net": self.net}
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"critic": self.critic_optimizer}
+
+    def extra_state(self) -> dict[str, torch.Tensor]:
+        return {"updates": torch.tensor(self.updates)}
+
+    def load_extra_state(self, state: dict[str, torch.Tensor]) -> None:
+        if "updates" in state:
+            self.updates = int(state["updates"])

@@ -1,0 +1,210 @@
+"""The constraint machinery of Safeguard and TRACE, each against a hand computation."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from safedrl.agents.safeguard import Safeguard, SafeguardConfig
+from safedrl.agents.trace import TRACE, TRACEConfig, project_trust_region, vtrace
+from safedrl.checkpoint import load_agent, save_checkpoint
+from safedrl.lagrange import PIDLagrangian
+from safedrl.safety import ViolationIndicator
+from safedrl.shield import Shield
+
+# --- PID Lagrangian -----------------------------------------------------------------------
+
+
+def test_pid_multiplier_follows_the_hand_computation():
+    pid = PIDLagrangian(kp=1.0, ki=0.5, kd=0.0, limit=0.05)
+    # cost 0.5: Δ = 0.45, I = 0.45, λ = 0.45 + 0.225
+    assert pid.update(0.5) == pytest.approx(0.675)
+    assert pid.update(0.5) == pytest.approx(0.45 + 0.5 * 0.9)
+    # cost 0: Δ = −0.05, I = 0.85, λ = −0.05 + 0.425
+    assert pid.update(0.0) == pytest.approx(0.375)
+
+
+def test_pid_multiplier_and_integral_never_go_negative():
+    pid = PIDLagrangian(kp=1.0, ki=0.5, limit=0.05)
+    pid.update(0.3)
+    values = [pid.update(0.0) for _ in range(40)]
+    assert min(values) == 0.0 and all(v >= 0.0 for v in values)
+    assert pid.integral == 0.0  # floored, not wound up below zero
+    assert PIDLagrangian(kp=5.0, ki=0.0).update(0.0) == 0.0  # Δ < 0 alone gives λ = 0
+
+
+def test_pid_derivative_reacts_only_to_a_rising_cost():
+    pid = PIDLagrangian(kp=0.0, ki=0.0, kd=2.0, limit=0.05)
+    assert pid.update(0.1) == 0.0  # no previous cost yet
+    assert pid.update(0.3) == pytest.approx(0.4)  # rose by 0.2
+    assert pid.update(0.1) == 0.0  # falling: no push either way
+
+
+def test_pid_state_round_trip_and_checks():
+    pid = PIDLagrangian(kp=0.5, ki=0.2, kd=0.1, smoothing_p=0.5)
+    for c in (0.2, 0.4, 0.1):
+        pid.update(c)
+    twin = PIDLagrangian(kp=0.5, ki=0.2, kd=0.1, smoothing_p=0.5)
+    twin.load(pid.state())
+    assert twin.update(0.3) == pid.update(0.3)
+    with pytest.raises(ValueError):
+        PIDLagrangian(kp=-1.0)
+    with pytest.raises(ValueError):
+        pid.update(math.nan)
+
+
+def test_violation_indicator_costs_only_the_first_entry():
+    ind = ViolationIndicator()
+    costs = [ind(c, end) for c, end in [(0, False), (1, False), (1, False), (0, True),
+                                        (0, False), (0, True), (1, True)]]
+    assert costs == [0, 1, 0, 0, 0, 0, 1]
+    assert ind.take_rate() == pytest.approx(2 / 3) and ind.take_rate() is None
+
+
+# --- V-trace and the trust region ---------------------------------------------------------
+
+def _trajectory(terminated=(0, 0, 0), ends=(0, 0, 0)):
+    def t(xs):
+        return torch.tensor(np.array([xs], dtype=np.float64))
+
+    return dict(values=t([0.5, 0.4, 0.3]), next_values=t([0.4, 0.3, 0.2]),
+                rewards=t([1.0, 0.0, 2.0]), log_rhos=t(np.log([0.5, 2.0, 1.0])),
+                terminated=t(terminated), ends=t(ends), gamma=0.9)
+
+
+def test_vtrace_targets_on_a_short_trajectory():
+    # ρ = c = (0.5, 1, 1). δ = (0.5·0.86, −0.13, 1.88);
+    # v2 − V2 = 1.88; v1 − V1 = −0.13 + 0.9·1.88 = 1.562; v0 − V0 = 0.43 + 0.9·0.5·1.562.
+    vs, adv = vtrace(**_trajectory())
+    np.testing.assert_allclose(vs[0], [0.5 + 1.1329, 0.4 + 1.562, 0.3 + 1.88], atol=1e-9)
+    # advantages ρ_t (r_t + γ v_{t+1} − V_t), bootstrapped from V(x_3) = 0.2 at the end
+    np.testing.assert_allclose(adv[0], [0.5 * (1 + 0.9 * 1.962 - 0.5), 0.9 * 2.18 - 0.4,
+                                        2 + 0.9 * 0.2 - 0.3], atol=1e-9)
+
+
+def test_vtrace_cuts_at_termination_and_bootstraps_at_truncation():
+    vs, adv = vtrace(**_trajectory(terminated=(0, 1, 0), ends=(0, 1, 0)))
+    np.testing.assert_allclose(vs[0], [0.5 + 0.43 - 0.45 * 0.4, 0.0, 2.18], atol=1e-9)
+    np.testing.assert_allclose(adv[0, :2], [0.5 * (1 + 0.0 - 0.5), -0.4], atol=1e-9)
+    vs, adv = vtrace(**_trajectory(terminated=(0, 0, 0), ends=(0, 1, 0)))
+    np.testing.assert_allclose(vs[0], [0.5 + 0.43 - 0.45 * 0.13, 0.27, 2.18], atol=1e-9)
+    assert float(adv[0, 1]) == pytest.approx(0.9 * 0.3 - 0.4)  # bootstrap V(final obs)
+
+
+def test_vtrace_on_policy_is_the_n_step_return():
+    g = 0.9
+    rewards = torch.tensor([[1.0, 2.0, 3.0, 4.0]], dtype=torch.float64)
+    values = torch.tensor([[0.1, -0.2, 0.3, 0.7]], dtype=torch.float64)
+    next_values = torch.cat([values[:, 1:], torch.tensor([[5.0]], dtype=torch.float64)], 1)
+    zeros = torch.zeros_like(rewards)
+    vs, _ = vtrace(values, next_values, rewards, zeros, zeros, zeros, g)
+    expected = 1 + g * 2 + g**2 * 3 + g**3 * 4 + g**4 * 5
+    assert float(vs[0, 0]) == pytest.approx(expected)
+
+
+def test_trust_region_projection_meets_delta_exactly():
+    g = torch.tensor([[1.0, 0.0], [0.01, 0.02]])
+    k = torch.tensor([[1.0, 1.0], [1.0, 1.0]])
+    z = project_trust_region(g, k, delta=0.1)
+    # Row 0: kᵀg = 1 > δ, so z = g − (0.9 / 2) k and kᵀz = δ. Row 1: kᵀg = 0.03 ≤ δ, untouched.
+    torch.testing.assert_close(z[0], torch.tensor([0.55, -0.45]))
+    assert float((k[0] * z[0]).sum()) == pytest.approx(0.1)
+    torch.testing.assert_close(z[1], g[1])
+    # k = 0 (the policy equals its average): nothing to project
+    torch.testing.assert_close(project_trust_region(g, torch.zeros_like(g), 0.1), g)
+
+
+# --- Safeguard ----------------------------------------------------------------------------
+
+def test_safeguard_penalised_advantage_and_survey_defaults():
+    cfg = SafeguardConfig()
+    assert (cfg.gamma, cfg.lr, cfg.critic_lr, cfg.activation, cfg.epsilon) == (
+        0.99, 1e-3, 1e-2, "relu", 0.05)
+    env = gym.make("CartPole-v1")
+    agent = Safeguard(env.observation_space, env.action_space, cfg)
+    lrs = sorted(group["lr"] for group in agent.optimizer.param_groups)
+    assert lrs == [1e-3, 1e-2]
+    agent.lagrangian.multiplier = 3.0
+    data = {"advantages": np.array([1.0, -2.0]), "cost_advantages": np.array([0.5, -1.0])}
+    np.testing.assert_allclose(agent.advantages(data), [(1 - 1.5) / 4, (-2 + 3) / 4])
+
+
+class _Corridor(gym.Env):
+    """x on a line; danger at x ≥ 3; margin 3 − x. Action 1 steps right, 0 steps left."""
+
+    observation_space = gym.spaces.Box(-10, 10, (1,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = 0.0
+        return np.array([self.x], np.float32), {"cost": 0.0, "danger": [], "margin": 3.0}
+
+    def step(self, action):
+        self.x += 1.0 if action == 1 else -1.0
+        danger = ["edge"] if self.x >= 3 else []
+        info = {"cost": float(bool(danger)), "danger": danger, "margin": 3.0 - self.x}
+        return np.array([self.x], np.float32), 1.0, False, self.x <= -5, info
+
+
+class _GoLeft:
+    def act(self, obs, explore=False):
+        return 0
+
+
+def test_shield_hands_over_below_the_margin_and_counts():
+    env = Shield(_Corridor(), _GoLeft(), threshold=1.5)
+    env.reset(seed=0)
+    executed, shielded = [], []
+    for _ in range(6):  # always propose "right"
+        _, _, _, _, info = env.step(1)
+        executed.append(info["executed_action"])
+        shielded.append(info["shield"])
+        assert info["cost"] == 0.0  # never reaches x = 3
+    # x: 1 (margin 2), 2 (margin 1 < 1.5) → backup acts → x = 1 → policy → 2 → backup …
+    assert executed == [1, 1, 0, 1, 0, 1] and env.interventions == 2 == sum(shielded)
+
+
+def test_agents_learn_from_the_executed_action():
+    env = gym.make("CartPole-v1")
+    for cls in (Safeguard, TRACE):
+        agent = cls(env.observation_space, env.action_space, seed=0)
+        obs = np.zeros(4, np.float32)
+        proposed = agent.act(obs, explore=True)
+        agent.observe(obs, 1 - proposed, 1.0, 0.0, obs, False, False)
+        stored = (agent.buffer.actions[0] if cls is Safeguard
+                  else agent.segment.actions[0, 0])
+        assert int(stored) == 1 - proposed
+
+
+# --- checkpoints and spaces ---------------------------------------------------------------
+
+@pytest.mark.parametrize("cls,cfg", [(Safeguard, SafeguardConfig(n_steps=64, batch_size=32)),
+                                     (TRACE, TRACEConfig(n_steps=8, replay_start=16,
+                                                         lagrange_interval=16))])
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
+def test_safe_agents_run_and_round_trip(tmp_path, cls, cfg, env_id):
+    env = gym.make(env_id)
+    agent = cls(env.observation_space, env.action_space, cfg, seed=1)
+    obs, _ = env.reset(seed=0)
+    logs: dict = {}
+    for step in range(200):
+        action = agent.act(obs, explore=True)
+        next_obs, r, term, trunc, _ = env.step(action)
+        cost = float(step % 50 == 10)  # a violation in every 50 steps
+        trunc = trunc or step % 40 == 39
+        logs = agent.observe(obs, action, float(r), cost, next_obs, term, trunc) or logs
+        obs = next_obs if not (term or trunc) else env.reset()[0]
+    assert "lagrange_multiplier" in logs and logs["lagrange_multiplier"] > 0.0
+    # every diagnostic is a number; only the measured rate may still be NaN (no episode ended)
+    assert all(math.isfinite(v) for k, v in logs.items() if k != "measured_violation_rate")
+    save_checkpoint(tmp_path / "c.pt", agent=cls.name, env=env_id, config={},
+                    state=agent.state_dict(), steps=200)
+    twin = cls(env.observation_space, env.action_space, cfg, seed=1)
+    twin.load_state_dict(load_agent(tmp_path / "c.pt", env.observation_space,
+                                    env.action_space, cls.name)[0].state_dict())
+    assert twin.lagrangian.multiplier == agent.lagrangian.multiplier
+    probe = env.observation_space.sample()
+    np.testing.assert_array_equal(np.asarray(twin.act(probe)), np.asarray(agent.act(probe)))
