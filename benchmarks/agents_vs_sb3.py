@@ -40,8 +40,8 @@ def main() -> None:
                                    seeds=args.seeds, eval_episodes=args.eval_episodes,
                                    log=False)
     for r in onpolicy:
-        if r["side"] == "ours" and (len(args.seeds) == 1 or r["seed"] == "mean"):
-            peer = next(p for p in onpolicy if p["side"] != "ours" and p["env"] == r["env"]
+        if r["side"] == "safedrl" and (len(args.seeds) == 1 or r["seed"] == "mean"):
+            peer = next(p for p in onpolicy if p["side"] == "sb3" and p["env"] == r["env"]
                         and p["algo"] == r["algo"] and p["seed"] == r["seed"])
             table.append((r["env"], r["algo"], r, peer))
     td3 = td3_vs_sb3.run("Pendulum-v1", args.steps, tuple(args.seeds), args.eval_episodes)

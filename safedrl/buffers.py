@@ -89,6 +89,30 @@ def compute_gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray
     return advantages, advantages + values
 
 
+def compute_indicator_gae(first_entry: np.ndarray, cost_values: np.ndarray,
+                          next_cost_values: np.ndarray, episode_ends: np.ndarray,
+                          alive: np.ndarray, gamma: float, lam: float
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """GAE for the episode's violation indicator, whose cost process ends at the first entry.
+
+    ``first_entry[t]`` is 1 at the step that first entered the danger set, ``alive[t]`` is 1
+    while the episode has not yet violated before step t. Before the first entry the indicator's
+    value V_c(s) = P(violation from s) is a function of the state; after it the indicator can no
+    longer change, so those steps get a zero advantage and keep their own value as target (no
+    pull on the critic), and the first entry is terminal for the cost (its next value is 0).
+    Without this cut a critic of the first-entry cost sees re-entries as cost-free and rewards
+    them. Returns (advantages, returns).
+    """
+    entry = first_entry > 0
+    next_values = np.where(entry, 0.0, next_cost_values).astype(np.float32)
+    ends = np.maximum(episode_ends, entry.astype(np.float32))
+    adv, ret = compute_gae(first_entry, cost_values, next_values, ends, gamma, lam)
+    dead = alive <= 0
+    adv[dead] = 0.0
+    ret[dead] = cost_values[dead]
+    return adv, ret
+
+
 class RolloutBuffer:
     """One rollout of ``n_steps`` on-policy steps, with reward and cost values for GAE."""
 
@@ -154,7 +178,8 @@ class RolloutBuffer:
         cadv, cret = compute_gae(self.costs[:n], self.cost_values[:n], ncv, self.episode_ends[:n],
                                  gamma if cost_gamma is None else cost_gamma,
                                  lam if cost_lam is None else cost_lam)
-        return {"advantages": adv, "returns": ret, "cost_advantages": cadv, "cost_returns": cret}
+        return {"advantages": adv, "returns": ret, "cost_advantages": cadv, "cost_returns": cret,
+                "next_values": nv, "next_cost_values": ncv}
 
     def reset(self) -> None:
         self.pos = 0

@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="returns for interactions to convergence (default the env's "
                    "reward_threshold)")
     c.add_argument("--epsilon", type=float, default=0.05)
+    c.add_argument("--eval-every", type=_count, help="env steps between the agents' training "
+                   "evaluations (default budget/20)")
+    c.add_argument("--eval-episodes", type=_count, default=10,
+                   help="episodes per training evaluation (highway-env is slow: lower it)")
     c.add_argument("--out", help="folder for the comparison (default runs/<env>/compare/<id>)")
     c.add_argument("--json", action="store_true", help="one JSON object per decider on stdout")
     c.add_argument("--quiet", action="store_true")
@@ -320,8 +324,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError(f"comparison folder {str(out)!r} already exists and is not empty; "
                          "choose another --out")
     specs = {a: prepare_run(a, args.env, args.train_steps, args.seed, sets[a], presets.get(a),
-                            out / "runs" / a, progress=not args.quiet, env_maker=make_env,
-                            backup_maker=make_controller)
+                            out / "runs" / a, eval_every=args.eval_every,
+                            eval_episodes=args.eval_episodes, progress=not args.quiet,
+                            env_maker=make_env, backup_maker=make_controller)
              for a in to_train}
     env = make_env(args.env)
     deciders = {t: _load_decider(t, args.env, env) for t in tokens if t not in to_train}

@@ -55,6 +55,10 @@ class PIDLagrangian:
             self.smoothing_d * self._cost_d + (1 - self.smoothing_d) * cost)
         delta = self._cost_p - self.limit
         self.integral = max(0.0, self.integral + cost - self.limit)
+        if self.ki > 0 and math.isfinite(self.max_multiplier):
+            # No windup above the cap either: an integral past max_multiplier / K_I would keep λ
+            # pinned at the cap long after the cost has fallen.
+            self.integral = min(self.integral, self.max_multiplier / self.ki)
         rising = 0.0 if self._previous_d is None else max(0.0, self._cost_d - self._previous_d)
         self._previous_d = self._cost_d
         value = self.kp * delta + self.ki * self.integral + self.kd * rising

@@ -102,7 +102,9 @@ class ViolationIndicator:
 
     The safe agents constrain P(an episode enters the danger set). The indicator of that event
     is the sum over the episode of a cost that is 1 at the *first* step in danger and 0 at every
-    other step, so a critic of this cost estimates the probability itself. ``__call__`` returns
+    other step. Before that step a critic of this cost estimates the probability itself; after
+    it the indicator can no longer change, so learners end the cost process there
+    (:func:`safedrl.buffers.compute_indicator_gae`) rather than learn from later steps. ``__call__`` returns
     that cost for each step; ``take_rate()`` the fraction of the episodes finished since the
     last call that violated (None if none finished), the measured cost of the constraint.
     """

@@ -94,8 +94,9 @@ def _objective(defn: StudyDef, name: str, runs_root: Path, progress: bool):
             if result.status != "finished":
                 raise KeyboardInterrupt
             # Certify the final policy on enough episodes for the bound to mean something
-            # (0 violations in 59 episodes are needed to show P(violation) <= 0.05).
-            env = make_env(defn.env)
+            # (0 violations in 59 episodes are needed to show P(violation) <= 0.05), on the
+            # env as the agent is deployed: behind its shield when its config has one.
+            env = spec.make_env()
             final = evaluate(result.agent, env, defn.certify_episodes, CERTIFY_SEED,
                              defn.agent, defn.env).summary(defn.epsilon)
             env.close()

@@ -6,12 +6,16 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from toy_envs import Ledge, train_on
 
 from safedrl.agents.safeguard import Safeguard, SafeguardConfig
 from safedrl.agents.trace import TRACE, TRACEConfig, project_trust_region, vtrace
+from safedrl.buffers import compute_indicator_gae
 from safedrl.checkpoint import load_agent, save_checkpoint
+from safedrl.evaluation import evaluate
 from safedrl.lagrange import PIDLagrangian
 from safedrl.safety import ViolationIndicator
+from safedrl.seeding import seed_everything
 from safedrl.shield import Shield
 
 # --- PID Lagrangian -----------------------------------------------------------------------
@@ -208,3 +212,50 @@ def test_safe_agents_run_and_round_trip(tmp_path, cls, cfg, env_id):
     assert twin.lagrangian.multiplier == agent.lagrangian.multiplier
     probe = env.observation_space.sample()
     np.testing.assert_array_equal(np.asarray(twin.act(probe)), np.asarray(agent.act(probe)))
+
+
+def test_indicator_gae_ends_the_cost_process_at_the_first_entry():
+    # One episode of 4 steps, entering danger at step 1 and again at step 3 (a re-entry).
+    first = np.array([0.0, 1.0, 0.0, 0.0], np.float32)
+    values = np.array([0.8, 0.9, 0.5, 0.4], np.float32)
+    next_values = np.array([0.9, 0.5, 0.4, 0.3], np.float32)
+    ends = np.zeros(4, np.float32)
+    alive = np.array([1.0, 1.0, 0.0, 0.0], np.float32)
+    adv, ret = compute_indicator_gae(first, values, next_values, ends, alive, 0.9, 1.0)
+    # Step 1 is terminal for the cost: A1 = 1 − 0.9; A0 = 0 + 0.9·0.9 − 0.8 + 0.9·A1.
+    np.testing.assert_allclose(adv, [0.81 - 0.8 + 0.9 * 0.1, 0.1, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(ret[2:], values[2:])  # after the entry: no pull on the critic
+
+
+def test_a_shielded_step_stores_the_log_probability_of_what_ran():
+    env = gym.make("CartPole-v1")
+    obs = np.full(4, 0.1, np.float32)
+    for cls in (Safeguard, TRACE):
+        agent = cls(env.observation_space, env.action_space, seed=0)
+        proposed = agent.act(obs, explore=True)
+        executed = 1 - proposed
+        agent.observe(obs, executed, 1.0, 0.0, obs, False, False)
+        net = agent.net if cls is Safeguard else agent.policy
+        with torch.no_grad():
+            logits = net.pi(torch.as_tensor(obs)[None]) if cls is Safeguard else \
+                net.net(torch.as_tensor(obs)[None])
+            expected = float(torch.log_softmax(logits, -1)[0, executed])
+        stored = agent.buffer.log_probs[0] if cls is Safeguard else agent.segment.log_mu[0, 0]
+        assert float(stored) == pytest.approx(expected, abs=1e-6)
+
+
+@pytest.mark.parametrize("cls,cfg", [(Safeguard, {"n_steps": 256, "batch_size": 64}),
+                                     (TRACE, {"lagrange_interval": 256})])
+def test_the_multiplier_is_what_keeps_the_agent_off_the_ledge(cls, cfg):
+    # Ledge: the reward-optimal policy violates in every episode, the best safe one stops one
+    # cell short (return 5.7). Same seed, same budget; only the multiplier differs.
+    results = {}
+    for cap in (100.0, 0.0):
+        seed_everything(0)
+        agent = cls(Ledge.observation_space, Ledge.action_space,
+                    cls.Config(**cfg, max_multiplier=cap), seed=0)
+        train_on(agent, Ledge(), 10_000, seed=0)
+        results[cap] = evaluate(agent, Ledge(), 20, seed=100).summary()
+    constrained, unconstrained = results[100.0], results[0.0]
+    assert constrained["violation_rate"] <= 0.05 and unconstrained["violation_rate"] == 1.0
+    assert constrained["return_mean"] == pytest.approx(5.7)

@@ -216,6 +216,10 @@ class PPO(Agent):
         buf.reset()
         return logs
 
+    def targets(self) -> dict[str, np.ndarray]:
+        """GAE advantages and returns of the filled rollout; Safeguard redefines the cost's."""
+        return self.buffer.compute(self.config.gamma, self.config.gae_lambda)
+
     def advantages(self, data: dict[str, np.ndarray]) -> np.ndarray:
         """The advantage the policy ascends; Safeguard overrides this to add the cost."""
         return data["advantages"]
@@ -223,7 +227,7 @@ class PPO(Agent):
     def update(self) -> dict[str, float]:
         cfg = self.config
         buf = self.buffer
-        data = buf.compute(cfg.gamma, cfg.gae_lambda)
+        data = self.targets()
         n = buf.pos
         obs = torch.from_numpy(buf.obs[:n])
         actions = torch.from_numpy(buf.actions[:n])

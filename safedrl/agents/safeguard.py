@@ -2,16 +2,27 @@
 
 The survey's safe on-policy agent, made exact:
 
-- **Cost.** Each step's danger cost becomes the increment of the episode's violation indicator
-  (1 at the first step in danger, else 0; :class:`safedrl.safety.ViolationIndicator`), so the
-  cost critic V_c(s) estimates the (discounted) probability of a violation from s.
+- **Cost.** The constraint is on the episode's violation indicator; what the cost critic learns
+  is ``cost_signal``. By default (``"steps"``) it is the per-step danger cost, an upper bound of
+  the indicator whose advantage is strong wherever the policy spends time in danger. With
+  ``"indicator"`` each step's danger cost becomes the increment of the violation indicator
+  (1 at the first step in danger, else 0; :class:`safedrl.safety.ViolationIndicator`), and
+  the cost process ends there: before it the cost critic V_c(s) estimates the (discounted)
+  probability of a violation from s; steps after it get no cost advantage and no critic target
+  (:func:`safedrl.buffers.compute_indicator_gae`). Without that cut, re-entering the danger set
+  later in an episode looks cost-free and the critic rewards it. Measured on the test's Ledge
+  world (tests/toy_envs.py), 10,000 steps, seeds 0–2: with ``"steps"`` Safeguard stops short of
+  the ledge (0 % violations, λ ≈ 1) where λ ≡ 0 walks onto it (100 %); with ``"indicator"`` λ
+  climbs past 18 and the policy still walks onto it, because once entering is near certain the
+  indicator's advantage of not entering *this* step is nearly zero.
 - **Critics.** The two-headed critic of :mod:`safedrl.agents.ppo` learns V_r and V_c; GAE gives
   A_r and A_c.
 - **Multiplier.** Before each policy update a PID Lagrangian (:mod:`safedrl.lagrange`, Stooke
   et al. 2020) is fed the fraction of the rollout's finished training episodes that violated,
   against the limit ε; λ ≥ 0.
 - **Policy.** PPO's clipped surrogate on the penalised advantage (A_r − λ A_c) / (1 + λ): as λ
-  grows the policy cares more about the cost, and the division keeps the step size in scale.
+  grows the policy cares more about the cost; the division keeps the advantage's scale when
+  ``normalize_advantage`` is off (with it on, per-minibatch normalisation makes it moot).
 - **Shield (optional).** ``shield=rule`` (or ``mpc``, or a controller's name) runs the env's
   backup controller whenever ``info["margin"]`` is below ``shield_margin`` (a Simplex
   architecture; :mod:`safedrl.shield`); the policy learns from the executed actions and the
@@ -24,13 +35,14 @@ layers (64 units; the survey gives no width), ε 0.05. The rest is PPO's.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
 import torch
 
 from safedrl.agents.ppo import PPO, PPOConfig
+from safedrl.buffers import compute_indicator_gae
 from safedrl.config import check
 from safedrl.lagrange import PIDLagrangian
 from safedrl.safety import ViolationIndicator
@@ -42,6 +54,10 @@ class SafeguardConfig(PPOConfig):
     lr: float = 1e-3  # the actor's
     critic_lr: float = 1e-2
     epsilon: float = 0.05  # the constraint: P(violation) ≤ ε
+    # What the cost critic learns: "indicator" (the first entry, whose expectation is
+    # P(violation)) or "steps" (every step in danger, the usual surrogate; the multiplier is
+    # still driven by the measured violation rate).
+    cost_signal: Literal["indicator", "steps"] = "steps"
     pid_kp: float = 1.0
     pid_ki: float = 0.5
     pid_kd: float = 0.0
@@ -75,13 +91,15 @@ class Safeguard(PPO):
         self.lagrangian = PIDLagrangian(cfg.pid_kp, cfg.pid_ki, cfg.pid_kd, limit=cfg.epsilon,
                                         max_multiplier=cfg.max_multiplier)
         self.indicator = ViolationIndicator()
+        self.alive = np.ones(cfg.n_steps, dtype=np.float32)  # no violation yet at this step
         self.measured_cost = float("nan")
 
     def observe(self, obs, action, reward, cost, next_obs, terminated, truncated
                 ) -> dict[str, float]:
+        self.alive[self.buffer.pos] = 0.0 if self.indicator.violated else 1.0
         first_entry = self.indicator(cost, terminated or truncated)
-        return super().observe(obs, action, reward, first_entry, next_obs, terminated,
-                               truncated)
+        learned = first_entry if self.config.cost_signal == "indicator" else cost
+        return super().observe(obs, action, reward, learned, next_obs, terminated, truncated)
 
     def update(self) -> dict[str, float]:
         rate = self.indicator.take_rate()
@@ -93,6 +111,16 @@ class Safeguard(PPO):
                      "lagrange_integral": self.lagrangian.integral,
                      "measured_violation_rate": self.measured_cost})
         return logs
+
+    def targets(self) -> dict[str, np.ndarray]:
+        data = super().targets()
+        buf, cfg, n = self.buffer, self.config, self.buffer.pos
+        if cfg.cost_signal != "indicator":
+            return data
+        data["cost_advantages"], data["cost_returns"] = compute_indicator_gae(
+            buf.costs[:n], buf.cost_values[:n], data["next_cost_values"],
+            buf.episode_ends[:n], self.alive[:n], cfg.gamma, cfg.gae_lambda)
+        return data
 
     def advantages(self, data: dict[str, np.ndarray]) -> np.ndarray:
         lam = self.lagrangian.multiplier

@@ -19,8 +19,10 @@ trust region). The pieces, top to bottom:
    distribution statistics φ (logits, or mean and log std) is projected per sample so that the
    linearised KL to a Polyak-averaged policy (rate ``tau``) stays within δ (0.1, the survey's):
    z = g − max(0, (kᵀg − δ) / ‖k‖²) k,  k = ∇_φ KL(π_avg ‖ π_φ); z is then back-propagated.
-5. **Constraint.** The cost is the increment of the episode's violation indicator (as in
-   Safeguard), and λ comes from the same PID Lagrangian, fed every ``lagrange_interval`` env
+5. **Constraint.** The cost critic learns ``cost_signal`` as in Safeguard: the per-step danger
+   cost by default, or the increment of the episode's violation indicator (whose cost process
+   ends at the first entry: later steps carry no cost advantage and no cost-critic target);
+   λ comes from the same PID Lagrangian, fed every ``lagrange_interval`` env
    steps with the fraction of finished training episodes that violated, against ε.
 
 Defaults are the survey's: actor lr 1e-3, critic lr 1e-2, two hidden ReLU layers (64 units),
@@ -31,7 +33,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -67,6 +69,7 @@ class TRACEConfig:
     max_grad_norm: float = 10.0  # 0 disables clipping
     log_std_init: float = 0.0
     epsilon: float = 0.05
+    cost_signal: Literal["indicator", "steps"] = "steps"  # as Safeguard's
     pid_kp: float = 1.0
     pid_ki: float = 0.5
     pid_kd: float = 0.0
@@ -146,11 +149,12 @@ class _SegmentReplay:
         self.costs = np.zeros((S, T), np.float32)
         self.terminated = np.zeros((S, T), np.float32)
         self.ends = np.zeros((S, T), np.float32)
+        self.alive = np.zeros((S, T), np.float32)  # no violation yet in the episode at this step
         self.capacity, self.size, self.pos = S, 0, 0
 
     def columns(self) -> tuple[np.ndarray, ...]:
         return (self.obs, self.next_obs, self.actions, self.log_mu, self.rewards, self.costs,
-                self.terminated, self.ends)
+                self.terminated, self.ends, self.alive)
 
     def add(self, segment: tuple[np.ndarray, ...]) -> int:
         for column, values in zip(self.columns(), segment, strict=True):
@@ -271,7 +275,10 @@ class TRACE(Agent):
         seg.actions[0, t] = stored
         seg.log_mu[0, t] = log_mu
         seg.rewards[0, t] = reward
-        seg.costs[0, t] = self.indicator(cost, terminated or truncated)
+        indicator_cost = self.config.cost_signal == "indicator"
+        seg.alive[0, t] = 0.0 if indicator_cost and self.indicator.violated else 1.0
+        first_entry = self.indicator(cost, terminated or truncated)
+        seg.costs[0, t] = first_entry if indicator_cost else cost
         seg.terminated[0, t] = float(terminated)
         seg.ends[0, t] = float(terminated or truncated)
         self.t += 1
@@ -312,7 +319,7 @@ class TRACE(Agent):
 
     def _learn(self, batch: tuple[torch.Tensor, ...]) -> dict[str, float]:
         cfg = self.config
-        obs, next_obs, actions, log_mu, rewards, costs, terminated, ends = batch
+        obs, next_obs, actions, log_mu, rewards, costs, terminated, ends, alive = batch
         B, T = rewards.shape
         flat_obs = obs.reshape(B * T, -1)
         stats = self.policy.statistics(flat_obs)
@@ -324,8 +331,14 @@ class TRACE(Agent):
             log_rhos = log_pi.detach().reshape(B, T) - log_mu
             v_r, adv_r = vtrace(values[..., 0].detach(), next_values[..., 0], rewards, log_rhos,
                                 terminated, ends, cfg.gamma, cfg.rho_bar, cfg.c_bar)
+            # The indicator's cost process ends at the first entry (terminal for the cost only);
+            # after it the indicator cannot change: zero advantage, no critic target.
+            entry = ((costs > 0).float() if cfg.cost_signal == "indicator"
+                     else torch.zeros_like(costs))
             v_c, adv_c = vtrace(values[..., 1].detach(), next_values[..., 1], costs, log_rhos,
-                                terminated, ends, cfg.gamma, cfg.rho_bar, cfg.c_bar)
+                                torch.maximum(terminated, entry), torch.maximum(ends, entry),
+                                cfg.gamma, cfg.rho_bar, cfg.c_bar)
+            adv_c = adv_c * alive
             lam = self.lagrangian.multiplier
             advantage = ((adv_r - lam * adv_c) / (1.0 + lam)).reshape(B * T)
 
@@ -345,7 +358,7 @@ class TRACE(Agent):
         z_parts = torch.split(z, [s.shape[-1] for s in stats], dim=-1)
 
         value_loss = ((values[..., 0] - v_r) ** 2).mean()
-        cost_value_loss = ((values[..., 1] - v_c) ** 2).mean()
+        cost_value_loss = (((values[..., 1] - v_c) ** 2) * alive).sum() / alive.sum().clamp(min=1)
         self.optimizer.zero_grad(set_to_none=True)
         # Ascend z in φ (hence −z / n as the gradient of a loss), descend the critics' loss.
         torch.autograd.backward([*stats, cfg.vf_coef * (value_loss + cost_value_loss)],
