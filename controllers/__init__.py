@@ -13,6 +13,7 @@ import gymnasium as gym
 
 from controllers.arm_rule import ArmRuleController
 from controllers.cartpole_rule import CartPoleRuleController
+from controllers.drone_mpc import DroneMPCController
 from controllers.drone_pid import DronePIDController
 from controllers.highway_rule import HighwayRuleController
 from safedrl.errors import UsageError
@@ -20,6 +21,7 @@ from safedrl.errors import UsageError
 CONTROLLERS: dict[str, type] = {
     "arm-rule": ArmRuleController,
     "cartpole-rule": CartPoleRuleController,
+    "drone-mpc": DroneMPCController,
     "drone-pid": DronePIDController,
     "highway-rule": HighwayRuleController,
 }

@@ -99,4 +99,7 @@ def evaluate(decider: Decider, env: gym.Env, episodes: int, seed: int, name: str
         if on_episode is not None:
             on_episode(i, stats)
     env_label = env_name or (env.spec.id if env.spec else type(env).__name__)
-    return EvalResult(name, env_label, seed, results, np.frombuffer(times, dtype=np.float64))
+    diagnostics = getattr(decider, "diagnostics", None)  # e.g. an MPC's solve counts and times
+    extra = dict(diagnostics()) if callable(diagnostics) else {}
+    return EvalResult(name, env_label, seed, results, np.frombuffer(times, dtype=np.float64),
+                      extra)
