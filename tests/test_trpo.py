@@ -269,7 +269,7 @@ def test_checkpoint_round_trip_restores_decisions_critic_optimizer_and_counters(
     for a, b in zip(agent.net.state_dict().values(), restored.net.state_dict().values(),
                     strict=True):
         assert torch.equal(a, b)
-    saved, loaded = agent.critic_optimizer.state_dict(), restored.critic_optimizer.state_dict()
+    saved, loaded = agent.optimizer.state_dict(), restored.optimizer.state_dict()
     assert saved["state"] and saved["state"].keys() == loaded["state"].keys()
     for key, value in saved["state"].items():
         assert torch.equal(value["exp_avg_sq"], loaded["state"][key]["exp_avg_sq"])

@@ -149,7 +149,7 @@ class PPO(Agent):
         cfg = self.config
         obs_dim = int(np.prod(observation_space.shape))
         self.net = ActorCritic(obs_dim, action_space, cfg)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
+        self.optimizer = self.make_optimizer()
         discrete = self.net.discrete
         self.buffer = RolloutBuffer(cfg.n_steps, observation_space.shape,
                                     () if discrete else action_space.shape,
@@ -159,6 +159,10 @@ class PPO(Agent):
             self.high = action_space.high.astype(np.float32)
         self._pending: tuple | None = None
         self.updates = 0
+
+    def make_optimizer(self) -> torch.optim.Optimizer:
+        """Adam over every parameter; agents built on this rollout machinery choose their own."""
+        return torch.optim.Adam(self.net.parameters(), lr=self.config.lr, eps=1e-5, fused=True)
 
     # -- acting ---------------------------------------------------------------------------
     def _env_action(self, action: np.ndarray) -> Any:

@@ -37,7 +37,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -45,9 +44,7 @@ import torch
 from torch import nn
 from torch.distributions import Distribution, kl_divergence
 
-from safedrl.agents.base import Agent, obs_tensor
-from safedrl.agents.ppo import ActorCritic
-from safedrl.buffers import RolloutBuffer
+from safedrl.agents.ppo import PPO
 from safedrl.config import check, check_network
 
 
@@ -178,81 +175,25 @@ def _set_flat(params: list[nn.Parameter], flat: torch.Tensor) -> None:
 
 # -- the agent -----------------------------------------------------------------------------------
 
-class TRPO(Agent):
+class TRPO(PPO):
+    """PPO's rollout machinery (acting, shielded steps, GAE) with TRPO's update."""
+
     name = "trpo"
     Config = TRPOConfig
 
-    @classmethod
-    def unsupported(cls, observation_space: gym.Space, action_space: gym.Space) -> str | None:
-        if not isinstance(action_space, (gym.spaces.Discrete, gym.spaces.Box)):
-            return f"{cls.name} needs a Discrete or Box action space, got {action_space}"
-        return super().unsupported(observation_space, action_space)
-
     def __init__(self, observation_space: gym.Space, action_space: gym.Space,
                  config: TRPOConfig | None = None, seed: int = 0):
-        super().__init__(observation_space, action_space, config or self.Config(), seed)
-        cfg = self.config
-        obs_dim = int(np.prod(observation_space.shape))
-        self.net = ActorCritic(obs_dim, action_space, cfg)
-        discrete = self.net.discrete
+        super().__init__(observation_space, action_space, config or TRPOConfig(), seed)
         # The trust region covers the policy's parameters; Adam moves only the critic's.
         self.actor_params = list(self.net.pi.parameters())
-        if not discrete:
+        if not self.net.discrete:
             self.actor_params.append(self.net.log_std)
-        self.critic_optimizer = torch.optim.Adam(self.net.v.parameters(), lr=cfg.lr, eps=1e-5,
-                                                 fused=True)
-        self.buffer = RolloutBuffer(cfg.n_steps, observation_space.shape,
-                                    () if discrete else action_space.shape,
-                                    np.int64 if discrete else np.float32)
-        if not discrete:
-            self.low = action_space.low.astype(np.float32)
-            self.high = action_space.high.astype(np.float32)
-        self._pending: tuple | None = None
-        self.updates = 0
 
-    # -- acting (as PPO acts: the same network, the same rollout) --------------------------
-    def _env_action(self, action: np.ndarray) -> Any:
-        if self.net.discrete:
-            return int(action)
-        # np.clip's result, at a third of its call overhead on a one-element action.
-        return np.minimum(np.maximum(action, self.low), self.high)
-
-    def act(self, obs: Any, explore: bool = False) -> Any:
-        with torch.no_grad():
-            x = obs_tensor(obs)
-            if not explore:
-                return self._env_action(self.net.mode(self.net.dist(x))[0].numpy())
-            action, log_prob = self.net.sample(x)
-            value, cost_value = self.net.value(x)[0].tolist()
-        a = action[0].numpy()
-        self._pending = (obs, a, float(log_prob[0]), value, cost_value)
-        return self._env_action(a)
-
-    def values(self, obs: Any) -> tuple[float, float]:
-        """(reward value, cost value) of one observation."""
-        with torch.no_grad():
-            value, cost_value = self.net.value(obs_tensor(obs))[0].tolist()
-        return value, cost_value
+    def make_optimizer(self) -> torch.optim.Optimizer:
+        return torch.optim.Adam(self.net.v.parameters(), lr=self.config.lr, eps=1e-5,
+                                fused=True)
 
     # -- learning -------------------------------------------------------------------------
-    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated
-                ) -> dict[str, float]:
-        if self._pending is None:
-            raise RuntimeError("observe() without a preceding act(obs, explore=True)")
-        p_obs, p_action, log_prob, value, cost_value = self._pending
-        self._pending = None
-        buf = self.buffer
-        buf.add(p_obs, p_action, log_prob, reward, cost, value, cost_value)
-        if terminated:
-            buf.set_next_values(0.0, 0.0, True)
-        elif truncated or buf.full:
-            buf.set_next_values(*self.values(next_obs), bool(truncated))
-        if not buf.full:
-            return {}
-        logs = self.update()
-        buf.reset()
-        return logs
-
     def update(self) -> dict[str, float]:
         cfg = self.config
         buf = self.buffer
@@ -333,24 +274,14 @@ class TRPO(Agent):
             for start in range(0, n, cfg.batch_size):
                 mb = slice(start, start + cfg.batch_size)
                 value_losses = ((self.net.value(e_obs[mb]) - e_returns[mb]) ** 2).mean(0)
-                self.critic_optimizer.zero_grad(set_to_none=True)
+                self.optimizer.zero_grad(set_to_none=True)
                 value_losses.sum().backward()
-                self.critic_optimizer.step()
+                self.optimizer.step()
                 sums += value_losses.detach()
                 batches += 1
         value_loss, cost_value_loss = (sums / max(batches, 1)).tolist()
         return {"value_loss": value_loss, "cost_value_loss": cost_value_loss}
 
     # -- checkpoints ----------------------------------------------------------------------
-    def modules(self) -> dict[str, nn.Module]:
-        return {"net": self.net}
-
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        return {"critic": self.critic_optimizer}
-
-    def extra_state(self) -> dict[str, torch.Tensor]:
-        return {"updates": torch.tensor(self.updates)}
-
-    def load_extra_state(self, state: dict[str, torch.Tensor]) -> None:
-        if "updates" in state:
-            self.updates = int(state["updates"])
+        return {"critic": self.optimizer}
