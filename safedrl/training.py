@@ -22,6 +22,9 @@ import csv
 import json
 import math
 import os
+import signal
+import sys
+import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -138,6 +141,11 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     if eval_every is not None and eval_every <= 0:
         raise UsageError(f"--eval-every must be positive, got {eval_every}")
     config = build_config(agent, overrides, preset)
+    rollout = getattr(config, "n_steps", None)
+    if rollout is not None and steps < rollout:
+        print(f"safedrl: warning: --steps {steps:,} is below {agent}'s n_steps {rollout:,}: "
+              "the agent will never update (lower n_steps or raise the budget)",
+              file=sys.stderr)
     probe = env_maker(env)
     try:
         problem = AGENTS[agent].unsupported(probe.observation_space, probe.action_space)
@@ -299,6 +307,7 @@ def train(spec: RunSpec) -> RunResult:
                         config=config_dict, state=agent.state_dict(), steps=step)
         progress.update(step, row["steps_per_s"], row["return_mean"], row["cost_mean"])
 
+    previous_sigterm = _stop_on_sigterm()
     try:
         obs, _ = env.reset(seed=spec.seed)
         episode = EpisodeStats()
@@ -341,6 +350,8 @@ def train(spec: RunSpec) -> RunResult:
         save_checkpoint(run_dir / "checkpoint.pt", agent=spec.agent, env=spec.env_id,
                         config=config_dict, state=agent.state_dict(), steps=step)
     finally:
+        if previous_sigterm is not None:
+            signal.signal(signal.SIGTERM, previous_sigterm)
         progress.close()
         metrics_fh.close()
         episodes_fh.close()
@@ -350,6 +361,19 @@ def train(spec: RunSpec) -> RunResult:
 
     summary = _write_summary(spec, status, step, metrics, time.perf_counter() - start)
     return RunResult(spec, agent, status, step, metrics, summary)
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def _stop_on_sigterm():
+    """Treat SIGTERM (a scheduler's or ``timeout``'s stop) like Ctrl-C while training, so the
+    run folder is completed the same way; returns the handler to restore, or None when this
+    is not the main thread (only it may set signal handlers)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _raise_interrupt)
 
 
 def _write_summary(spec: RunSpec, status: str, steps_done: int,

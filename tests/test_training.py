@@ -91,3 +91,37 @@ def test_training_uses_one_torch_thread(tmp_path):
                        tensorboard=False, eval_episodes=1, env_maker=make_env)
     train(spec)
     assert torch.get_num_threads() == 1
+
+
+def test_sigterm_stops_like_ctrl_c(tmp_path, monkeypatch):
+    # A scheduler's stop (SIGTERM) completes the run folder the way Ctrl-C does.
+    import os
+    import signal
+
+    spec = prepare_run("ppo", "cartpole", 5000, seed=0, overrides={"n_steps": "128"},
+                       out=tmp_path / "run", eval_every=400, eval_episodes=2, progress=False,
+                       tensorboard=False, env_maker=make_env)
+    from safedrl.agents.ppo import PPO
+
+    real_observe = PPO.observe
+    calls = {"n": 0}
+
+    def observe(self, *args):
+        calls["n"] += 1
+        if calls["n"] == 1000:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_observe(self, *args)
+
+    monkeypatch.setattr(PPO, "observe", observe)
+    before = signal.getsignal(signal.SIGTERM)
+    result = train(spec)
+    assert result.status == "interrupted" and result.steps_done in (1000, 1001)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler is put back
+
+
+def test_a_budget_below_one_rollout_warns(tmp_path, capsys):
+    prepare_run("ppo", "cartpole", 1000, seed=0, out=tmp_path / "run", progress=False,
+                tensorboard=False, env_maker=make_env)
+    assert "will never update" in capsys.readouterr().err
