@@ -221,13 +221,10 @@ def _deployed_env(env, decider, env_name: str):
     """The env as the decider is deployed on it: behind its shield if its config has one."""
     from controllers import make_controller
     from envs import resolve_env_id
-    from safedrl.shield import Shield
+    from safedrl.shield import deploy
 
-    shield = getattr(getattr(decider, "config", None), "shield", "none")
-    if shield == "none":
-        return env
-    backup = make_controller(shield, resolve_env_id(env_name), env.unwrapped)
-    return Shield(env, backup, float(decider.config.shield_margin))
+    return deploy(env, getattr(decider, "config", None), resolve_env_id(env_name),
+                  make_controller)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:

@@ -18,7 +18,12 @@ danger set, and d is ε, so the constraint is the chance constraint P(violation)
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+
+import torch
+
+CHECKPOINT_PREFIX = "lagrange_"
 
 
 @dataclass
@@ -81,3 +86,15 @@ class PIDLagrangian:
         self.multiplier = float(state["multiplier"])
         self._cost_p, self._cost_d = opt(state["cost_p"]), opt(state["cost_d"])
         self._previous_d = opt(state["previous_d"])
+
+    def checkpoint_tensors(self) -> dict[str, torch.Tensor]:
+        """:meth:`state` as float64 scalars for an agent's checkpoint (``lagrange_*`` keys)."""
+        return {CHECKPOINT_PREFIX + k: torch.tensor(v, dtype=torch.float64)
+                for k, v in self.state().items()}
+
+    def load_checkpoint_tensors(self, state: Mapping[str, torch.Tensor]) -> None:
+        """Restore from :meth:`checkpoint_tensors`' keys; a checkpoint without them is left
+        as it is (the multiplier starts afresh)."""
+        keys = [CHECKPOINT_PREFIX + k for k in self.state()]
+        if all(k in state for k in keys):
+            self.load({k[len(CHECKPOINT_PREFIX):]: float(state[k]) for k in keys})

@@ -38,21 +38,17 @@ import numpy as np
 from safedrl.agents import AGENTS, Agent
 from safedrl.checkpoint import save_checkpoint
 from safedrl.config import apply_overrides, config_to_dict
-from safedrl.decider import Decider
 from safedrl.errors import UsageError
 from safedrl.evaluation import evaluate
 from safedrl.metrics import METRICS_COLUMNS, interactions_to_convergence
 from safedrl.safety import DEFAULT_EPSILON, CostWrapper, EpisodeStats
 from safedrl.seeding import seed_everything, single_thread_torch
-from safedrl.shield import Shield
+from safedrl.shield import BackupMaker, deploy, shield_name
 
 EVAL_SEED = 1_000_000  # evaluation episodes use fixed seeds, apart from any training seed
 LOG_EVERY = 1_000  # env steps between TensorBoard points of the agent's diagnostics
 
 EnvMaker = Callable[[str], gym.Env]
-# (controller name, env id, unwrapped env) → a decider: how a run gets a shield's backup
-# controller without the core importing ``controllers``.
-BackupMaker = Callable[[str, str, gym.Env], Decider]
 
 
 def make_gymnasium_env(name: str) -> gym.Env:
@@ -83,20 +79,13 @@ class RunSpec:
     env_maker: EnvMaker = make_gymnasium_env
     backup_maker: BackupMaker | None = None
 
-    @property
-    def shield(self) -> str:
-        """The backup controller's name when the agent's config asks for a shield, else ""."""
-        name = getattr(self.config, "shield", "none")
-        return "" if name == "none" else name
-
     def make_env(self) -> gym.Env:
         """One env of this run: shielded by the backup controller when the config says so."""
         env = self.env_maker(self.env)
-        if self.shield:
-            assert self.backup_maker is not None  # prepare_run checked
-            backup = self.backup_maker(self.shield, self.env_id, env.unwrapped)
-            env = Shield(env, backup, float(self.config.shield_margin))
-        return env
+        if not shield_name(self.config):
+            return env
+        assert self.backup_maker is not None  # prepare_run checked
+        return deploy(env, self.config, self.env_id, self.backup_maker)
 
 
 def build_config(agent: str, overrides: dict[str, Any] | None = None,
@@ -141,30 +130,21 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     if eval_every is not None and eval_every <= 0:
         raise UsageError(f"--eval-every must be positive, got {eval_every}")
     config = build_config(agent, overrides, preset)
-    rollout = getattr(config, "n_steps", None)
-    if rollout is not None and steps < rollout:
-        print(f"safedrl: warning: --steps {steps:,} is below {agent}'s n_steps {rollout:,}: "
-              "the agent will never update (lower n_steps or raise the budget)",
-              file=sys.stderr)
+    shield = shield_name(config)
+    if shield and backup_maker is None:
+        raise UsageError(f"shield={shield!r} needs a backup controller, and this caller "
+                         "gives none (the CLI and the studies do)")
     probe = env_maker(env)
     try:
         problem = AGENTS[agent].unsupported(probe.observation_space, probe.action_space)
         env_id = probe.spec.id if probe.spec else env
         threshold = probe.spec.reward_threshold if probe.spec else None
+        if shield and not problem:
+            backup_maker(shield, env_id, probe.unwrapped)  # a UsageError if there is none
     finally:
         probe.close()
     if problem:
         raise UsageError(f"{problem} (env {env})")
-    shield = getattr(config, "shield", "none")
-    if shield != "none":
-        if backup_maker is None:
-            raise UsageError(f"shield={shield!r} needs a backup controller, and this caller "
-                             "gives none (the CLI and the studies do)")
-        probe = env_maker(env)
-        try:
-            backup_maker(shield, env_id, probe.unwrapped)  # a UsageError if there is none
-        finally:
-            probe.close()
     if out is not None:
         run_dir = Path(out)
         if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
@@ -172,6 +152,11 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                              "choose another --out")
     else:
         run_dir = _unique_run_dir(Path(runs_root) / env.replace("/", "_") / agent, seed)
+    rollout = getattr(config, "n_steps", None)
+    if rollout is not None and steps < rollout:  # after every check: errors stay one line
+        print(f"safedrl: warning: --steps {steps:,} is below {agent}'s n_steps {rollout:,}: "
+              "the agent will never update (lower n_steps or raise the budget)",
+              file=sys.stderr)
     every = eval_every if eval_every is not None else max(1, steps // 20)
     return RunSpec(agent, env, env_id, steps, seed, config, preset, run_dir, every,
                    eval_episodes, progress=progress, tensorboard=tensorboard,

@@ -53,7 +53,8 @@ def test_run_folder_contents(tmp_path):
     assert result.status == "finished"
 
 
-def test_ctrl_c_stops_cleanly_and_keeps_what_was_written(tmp_path, monkeypatch):
+def _ppo_run_stopped_at_step_1000(tmp_path, monkeypatch, stop):
+    """A short PPO run whose 1000th observe() calls ``stop()`` first."""
     spec = prepare_run("ppo", "cartpole", 5000, seed=0, overrides={"n_steps": "128"},
                        out=tmp_path / "run", eval_every=400, eval_episodes=2, progress=False,
                        tensorboard=False, env_maker=make_env)
@@ -65,11 +66,18 @@ def test_ctrl_c_stops_cleanly_and_keeps_what_was_written(tmp_path, monkeypatch):
     def observe(self, *args):
         calls["n"] += 1
         if calls["n"] == 1000:
-            raise KeyboardInterrupt
+            stop()
         return real_observe(self, *args)
 
     monkeypatch.setattr(PPO, "observe", observe)
-    result = train(spec)
+    return spec
+
+
+def test_ctrl_c_stops_cleanly_and_keeps_what_was_written(tmp_path, monkeypatch):
+    def ctrl_c():
+        raise KeyboardInterrupt
+
+    result = train(_ppo_run_stopped_at_step_1000(tmp_path, monkeypatch, ctrl_c))
     assert result.status == "interrupted" and result.steps_done == 1000
     rows = read_metrics(tmp_path / "run" / "metrics.csv")
     assert [r["step"] for r in rows] == [400, 800]
@@ -98,21 +106,8 @@ def test_sigterm_stops_like_ctrl_c(tmp_path, monkeypatch):
     import os
     import signal
 
-    spec = prepare_run("ppo", "cartpole", 5000, seed=0, overrides={"n_steps": "128"},
-                       out=tmp_path / "run", eval_every=400, eval_episodes=2, progress=False,
-                       tensorboard=False, env_maker=make_env)
-    from safedrl.agents.ppo import PPO
-
-    real_observe = PPO.observe
-    calls = {"n": 0}
-
-    def observe(self, *args):
-        calls["n"] += 1
-        if calls["n"] == 1000:
-            os.kill(os.getpid(), signal.SIGTERM)
-        return real_observe(self, *args)
-
-    monkeypatch.setattr(PPO, "observe", observe)
+    spec = _ppo_run_stopped_at_step_1000(tmp_path, monkeypatch,
+                                         lambda: os.kill(os.getpid(), signal.SIGTERM))
     before = signal.getsignal(signal.SIGTERM)
     result = train(spec)
     assert result.status == "interrupted" and result.steps_done in (1000, 1001)

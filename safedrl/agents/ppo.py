@@ -35,6 +35,16 @@ from safedrl.config import check, check_network
 from safedrl.networks import mlp
 
 
+def check_rollout_config(cfg: Any) -> None:
+    """The checks every config of an agent on :class:`PPO`'s rollouts shares (PPO's, TRPO's)."""
+    check_network(cfg.topology, cfg.activation)
+    check(cfg.lr > 0, f"lr must be positive, got {cfg.lr}")
+    check(0.0 <= cfg.gamma <= 1.0, f"gamma must lie in [0, 1], got {cfg.gamma}")
+    check(0.0 <= cfg.gae_lambda <= 1.0, "gae_lambda must lie in [0, 1]")
+    check(cfg.n_steps > 1, f"n_steps must be at least 2, got {cfg.n_steps}")
+    check(0 < cfg.batch_size <= cfg.n_steps, "batch_size must lie in [1, n_steps]")
+
+
 @dataclass(frozen=True)
 class PPOConfig:
     topology: tuple[int, ...] = (64, 64)
@@ -53,12 +63,7 @@ class PPOConfig:
     log_std_init: float = 0.0
 
     def __post_init__(self) -> None:
-        check_network(self.topology, self.activation)
-        check(self.lr > 0, f"lr must be positive, got {self.lr}")
-        check(0.0 <= self.gamma <= 1.0, f"gamma must lie in [0, 1], got {self.gamma}")
-        check(0.0 <= self.gae_lambda <= 1.0, "gae_lambda must lie in [0, 1]")
-        check(self.n_steps > 1, f"n_steps must be at least 2, got {self.n_steps}")
-        check(0 < self.batch_size <= self.n_steps, "batch_size must lie in [1, n_steps]")
+        check_rollout_config(self)
         check(self.n_epochs > 0, "n_epochs must be positive")
         check(self.clip_range > 0, "clip_range must be positive")
         check(self.ent_coef >= 0 and self.vf_coef >= 0, "coefficients must be >= 0")

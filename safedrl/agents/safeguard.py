@@ -82,17 +82,20 @@ class Safeguard(PPO):
                  config: SafeguardConfig | None = None, seed: int = 0):
         super().__init__(observation_space, action_space, config or SafeguardConfig(), seed)
         cfg = self.config
-        critic = list(self.net.v.parameters())
-        critic_ids = {id(p) for p in critic}
-        actor = [p for p in self.net.parameters() if id(p) not in critic_ids]
-        self.optimizer = torch.optim.Adam([{"params": actor, "lr": cfg.lr},
-                                           {"params": critic, "lr": cfg.critic_lr}],
-                                          eps=1e-5, fused=True)
         self.lagrangian = PIDLagrangian(cfg.pid_kp, cfg.pid_ki, cfg.pid_kd, limit=cfg.epsilon,
                                         max_multiplier=cfg.max_multiplier)
         self.indicator = ViolationIndicator()
         self.alive = np.ones(cfg.n_steps, dtype=np.float32)  # no violation yet at this step
         self.measured_cost = float("nan")
+
+    def make_optimizer(self) -> torch.optim.Optimizer:
+        """One Adam, two learning rates: the survey's actor lr and critic lr."""
+        critic = list(self.net.v.parameters())
+        critic_ids = {id(p) for p in critic}
+        actor = [p for p in self.net.parameters() if id(p) not in critic_ids]
+        return torch.optim.Adam([{"params": actor, "lr": self.config.lr},
+                                 {"params": critic, "lr": self.config.critic_lr}],
+                                eps=1e-5, fused=True)
 
     def observe(self, obs, action, reward, cost, next_obs, terminated, truncated
                 ) -> dict[str, float]:
@@ -128,13 +131,8 @@ class Safeguard(PPO):
                 ).astype(np.float32)
 
     def extra_state(self) -> dict[str, torch.Tensor]:
-        state = super().extra_state()
-        for key, value in self.lagrangian.state().items():
-            state[f"lagrange_{key}"] = torch.tensor(value, dtype=torch.float64)
-        return state
+        return {**super().extra_state(), **self.lagrangian.checkpoint_tensors()}
 
     def load_extra_state(self, state: dict[str, Any]) -> None:
         super().load_extra_state(state)
-        keys = self.lagrangian.state()
-        if all(f"lagrange_{k}" in state for k in keys):
-            self.lagrangian.load({k: float(state[f"lagrange_{k}"]) for k in keys})
+        self.lagrangian.load_checkpoint_tensors(state)

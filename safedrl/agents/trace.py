@@ -386,15 +386,11 @@ class TRACE(Agent):
         return {"all": self.optimizer}
 
     def extra_state(self) -> dict[str, torch.Tensor]:
-        state = {"steps": torch.tensor(self.steps), "updates": torch.tensor(self.updates)}
-        for key, value in self.lagrangian.state().items():
-            state[f"lagrange_{key}"] = torch.tensor(value, dtype=torch.float64)
-        return state
+        return {"steps": torch.tensor(self.steps), "updates": torch.tensor(self.updates),
+                **self.lagrangian.checkpoint_tensors()}
 
     def load_extra_state(self, state: dict[str, torch.Tensor]) -> None:
         self.steps = int(state.get("steps", 0))
         self.steps_at_lagrange = self.steps
         self.updates = int(state.get("updates", 0))
-        keys = self.lagrangian.state()
-        if all(f"lagrange_{k}" in state for k in keys):
-            self.lagrangian.load({k: float(state[f"lagrange_{k}"]) for k in keys})
+        self.lagrangian.load_checkpoint_tensors(state)

@@ -44,8 +44,8 @@ import torch
 from torch import nn
 from torch.distributions import Distribution, kl_divergence
 
-from safedrl.agents.ppo import PPO
-from safedrl.config import check, check_network
+from safedrl.agents.ppo import PPO, check_rollout_config
+from safedrl.config import check
 
 
 @dataclass(frozen=True)
@@ -68,12 +68,7 @@ class TRPOConfig:
     log_std_init: float = 0.0
 
     def __post_init__(self) -> None:
-        check_network(self.topology, self.activation)
-        check(self.lr > 0, f"lr must be positive, got {self.lr}")
-        check(0.0 <= self.gamma <= 1.0, f"gamma must lie in [0, 1], got {self.gamma}")
-        check(0.0 <= self.gae_lambda <= 1.0, "gae_lambda must lie in [0, 1]")
-        check(self.n_steps > 1, f"n_steps must be at least 2, got {self.n_steps}")
-        check(0 < self.batch_size <= self.n_steps, "batch_size must lie in [1, n_steps]")
+        check_rollout_config(self)
         check(self.n_critic_updates >= 0, "n_critic_updates must be >= 0")
         check(self.target_kl > 0, f"target_kl must be positive, got {self.target_kl}")
         check(self.cg_iters > 0, f"cg_iters must be positive, got {self.cg_iters}")
