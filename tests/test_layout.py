@@ -1,5 +1,5 @@
 """DESIGN.md's import direction: safedrl (core) ← envs ← controllers ← studies; only
-safedrl/cli.py, a leaf nothing imports, wires them together."""
+the CLI package safedrl/cli/, a leaf nothing imports, wires them together."""
 
 import ast
 from pathlib import Path
@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+CLI = ROOT / "safedrl" / "cli"
 FORBIDDEN = {
     "safedrl": {"envs", "controllers", "studies"},
     "envs": {"controllers", "studies"},
@@ -27,7 +28,7 @@ def _imported_top_levels(path: Path) -> set[str]:
 @pytest.mark.parametrize("package", sorted(FORBIDDEN))
 def test_imports_flow_one_way(package):
     for path in (ROOT / package).rglob("*.py"):
-        if path == ROOT / "safedrl" / "cli.py":
+        if CLI in path.parents:
             continue
         bad = _imported_top_levels(path) & FORBIDDEN[package]
         assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
@@ -35,9 +36,9 @@ def test_imports_flow_one_way(package):
 
 def test_nothing_imports_the_cli():
     for path in ROOT.glob("*/**/*.py"):
-        if ".venv" in path.parts or path.name == "cli.py" or "tests" in path.parts:
+        if ".venv" in path.parts or CLI in path.parents or "tests" in path.parts:
             continue
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
-            if isinstance(node, ast.ImportFrom) and node.module == "safedrl.cli":
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("safedrl.cli"):
                 pytest.fail(f"{path} imports safedrl.cli")

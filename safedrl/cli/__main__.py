@@ -1,0 +1,5 @@
+import sys
+
+from safedrl.cli import main
+
+sys.exit(main())

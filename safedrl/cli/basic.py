@@ -1,0 +1,129 @@
+"""The everyday commands: list what exists, train an agent, evaluate a decider."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from safedrl.cli.common import (
+    check_epsilon,
+    check_seed,
+    count,
+    deployed_env,
+    load_decider,
+    overrides,
+)
+from safedrl.errors import UsageError
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    sub.add_parser("list", help="envs, agents, controllers and studies").set_defaults(
+        func=cmd_list)
+
+    t = sub.add_parser("train", help="train an agent on an env")
+    t.add_argument("agent")
+    t.add_argument("env", help="an alias (see `safedrl list`) or any gymnasium id")
+    t.add_argument("--steps", type=count, required=True, help="env steps budget")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="override an agent config field (repeatable)")
+    t.add_argument("--preset", help="a named preset of the agent's config, applied before --set")
+    t.add_argument("--out", help="run folder (default runs/<env>/<agent>/<run-id>)")
+    t.add_argument("--eval-every", type=count, help="env steps between evaluations "
+                   "(default budget/20)")
+    t.add_argument("--eval-episodes", type=count, default=10)
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument("--no-tensorboard", action="store_true")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="evaluate a controller or a checkpoint")
+    e.add_argument("decider", help="a controller name (`rule` is the env's own) or a "
+                   "checkpoint path, optionally as AGENT:PATH")
+    e.add_argument("env")
+    e.add_argument("--episodes", type=count, default=100)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--epsilon", type=float, default=0.05, help="safety level ε")
+    e.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    e.set_defaults(func=cmd_eval)
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    import gymnasium as gym
+
+    from controllers import CONTROLLERS
+    from envs import ENVS
+    from safedrl.agents import AGENTS
+    from studies import STUDIES
+
+    print("envs (alias → gymnasium id, reward threshold):")
+    alias_w = max(map(len, ENVS))
+    id_w = max(len(env_id) for env_id, _, _ in ENVS.values())
+    for alias, (env_id, _, _) in ENVS.items():
+        print(f"  {alias:<{alias_w}} {env_id:<{id_w}} {gym.spec(env_id).reward_threshold}")
+    print("  … or any registered gymnasium id")
+    print("agents:")
+    for name, cls in AGENTS.items():
+        presets = f"  presets: {', '.join(cls.presets)}" if cls.presets else ""
+        doc = (sys.modules[cls.__module__].__doc__ or "").strip().splitlines()[0]
+        print(f"  {name:<14} {doc}{presets}")
+    print("controllers (kind; envs):")
+    for name, cls in CONTROLLERS.items():
+        print(f"  {name:<14} {cls.kind}; {', '.join(cls.envs)}")
+    print("studies:")
+    for name, path in STUDIES.items():
+        print(f"  {name:<14} {path}")
+    if not STUDIES:
+        print("  (none yet)")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from controllers import make_controller
+    from envs import make_env
+    from safedrl.training import prepare_run, train
+
+    spec = prepare_run(args.agent, args.env, args.steps, args.seed, overrides(args.sets),
+                       args.preset, args.out, eval_every=args.eval_every,
+                       eval_episodes=args.eval_episodes, progress=not args.quiet,
+                       tensorboard=not args.no_tensorboard, env_maker=make_env,
+                       backup_maker=make_controller)
+    result = train(spec)
+    final = result.summary["final_eval"] or {}
+    conv = result.summary["interactions_to_convergence"]
+    print(f"{result.status}: {result.steps_done:,} steps in {result.summary['wall_s']:.1f} s; "
+          f"final eval return {final.get('return_mean', math.nan):.1f}, cost "
+          f"{final.get('cost_mean', math.nan):.2f}, P(violation) ≤ "
+          f"{final.get('violation_bound', math.nan):.3f}; interactions to convergence "
+          f"({spec.threshold}): {conv if conv is not None else 'not reached'}")
+    print(f"run folder: {spec.run_dir}")
+    return 130 if result.status == "interrupted" else 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from envs import make_env
+    from safedrl.evaluation import evaluate
+    from safedrl.reports import print_table
+    from safedrl.seeding import seed_everything, single_thread_torch
+
+    if args.episodes <= 0:
+        raise UsageError(f"--episodes must be positive, got {args.episodes}")
+    check_seed(args.seed)
+    check_epsilon(args.epsilon)
+    single_thread_torch()
+    seed_everything(args.seed)
+    env = make_env(args.env)
+    decider, extra = load_decider(args.decider, args.env, env)
+    env = deployed_env(env, decider, args.env)
+    result = evaluate(decider, env, args.episodes, args.seed, args.decider, args.env)
+    result.extra.update(extra)
+    summary = result.summary(args.epsilon)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print_table([summary], title=f"{args.decider} on {args.env}, {args.episodes} episodes "
+                    f"from seed {args.seed}")
+    return 0
+
+
