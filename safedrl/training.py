@@ -5,6 +5,8 @@ A run writes to its folder (``runs/<env>/<agent>/<run-id>/`` by default):
 - ``config.json``: agent, env, seed, budget and the resolved agent config;
 - ``metrics.csv``: one row per evaluation (step, return, cost, violations and bound, wall time);
 - ``episodes.csv``: one row per training episode (step, return, length, cost, violated);
+- ``diagnostics.csv``: the agent's own diagnostics (losses, KL, λ …) averaged over every
+  ``LOG_EVERY`` steps, one (step, key, value) row each, for the studies' loss curves;
 - ``tb/``: TensorBoard events (training episodes, evaluations, the agent's own diagnostics);
 - ``checkpoint.pt``: tensors only, rewritten atomically at every evaluation;
 - ``summary.json`` and ``learning_curve.png`` at the end, also after Ctrl-C.
@@ -49,6 +51,18 @@ EVAL_SEED = 1_000_000  # evaluation episodes use fixed seeds, apart from any tra
 LOG_EVERY = 1_000  # env steps between TensorBoard points of the agent's diagnostics
 
 EnvMaker = Callable[[str], gym.Env]
+# Called with each evaluation's metrics row; a returned string stops the run as "pruned" with
+# that reason (the studies' pruner).
+EvalHook = Callable[[dict[str, float]], str | None]
+
+
+class _Stop(Exception):
+    """Ends a run early with a status other than "finished" and the reason why."""
+
+    def __init__(self, status: str, reason: str):
+        super().__init__(reason)
+        self.status = status
+        self.reason = reason
 
 
 def make_gymnasium_env(name: str) -> gym.Env:
@@ -167,7 +181,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
 class RunResult:
     spec: RunSpec
     agent: Agent
-    status: str  # "finished" or "interrupted"
+    status: str  # "finished", "interrupted", "pruned" or "diverged"
     steps_done: int
     metrics: list[dict[str, float]]
     summary: dict[str, Any]
@@ -230,8 +244,10 @@ class _TensorBoard:
             self.writer.close()
 
 
-def train(spec: RunSpec) -> RunResult:
-    """Run ``spec`` to its budget or to Ctrl-C; the run folder is complete either way."""
+def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
+    """Run ``spec`` to its budget, to Ctrl-C, to a stop asked by ``on_eval``, or until the agent
+    diverges (a non-finite loss or evaluation return); the run folder is complete either way,
+    and ``summary.json`` says which ended it and why."""
     single_thread_torch()
     seed_everything(spec.seed)
     run_dir = spec.run_dir
@@ -254,6 +270,9 @@ def train(spec: RunSpec) -> RunResult:
     episodes_fh = open(run_dir / "episodes.csv", "w", newline="")
     episodes_csv = csv.writer(episodes_fh)
     episodes_csv.writerow(["step", "return", "length", "cost", "violated"])
+    diagnostics_fh = open(run_dir / "diagnostics.csv", "w", newline="")
+    diagnostics_csv = csv.writer(diagnostics_fh)
+    diagnostics_csv.writerow(["step", "key", "value"])
     tb = _TensorBoard(spec.tensorboard, run_dir / "tb")
     progress = _Progress(spec.progress, spec.steps, f"{spec.agent} on {spec.env}")
 
@@ -266,6 +285,7 @@ def train(spec: RunSpec) -> RunResult:
     start = time.perf_counter()
     step = 0
     status = "finished"
+    stop_reason = None
 
     def do_eval() -> None:
         result = evaluate(agent, eval_env, spec.eval_episodes, EVAL_SEED, spec.agent, spec.env)
@@ -291,6 +311,12 @@ def train(spec: RunSpec) -> RunResult:
         save_checkpoint(run_dir / "checkpoint.pt", agent=spec.agent, env=spec.env_id,
                         config=config_dict, state=agent.state_dict(), steps=step)
         progress.update(step, row["steps_per_s"], row["return_mean"], row["cost_mean"])
+        if not math.isfinite(row["return_mean"]):
+            raise _Stop("diverged", f"non-finite evaluation return at step {step}")
+        if on_eval is not None:
+            reason = on_eval(row)
+            if reason:
+                raise _Stop("pruned", reason)
 
     previous_sigterm = _stop_on_sigterm()
     try:
@@ -308,6 +334,8 @@ def train(spec: RunSpec) -> RunResult:
                 log_sums["shield_rate"] += info["shield"]
                 log_counts["shield_rate"] += 1
             for key, value in logs.items():
+                if not math.isfinite(value):  # NaN or inf: nothing learned after this counts
+                    raise _Stop("diverged", f"non-finite {key} ({value}) at step {step}")
                 log_sums[key] += value
                 log_counts[key] += 1
             if terminated or truncated:
@@ -323,12 +351,16 @@ def train(spec: RunSpec) -> RunResult:
             else:
                 obs = next_obs
             if step % LOG_EVERY == 0 and log_sums:
-                tb.scalars("agent", {k: log_sums[k] / log_counts[k] for k in log_sums}, step)
+                means = {k: log_sums[k] / log_counts[k] for k in log_sums}
+                tb.scalars("agent", means, step)
+                diagnostics_csv.writerows([step, k, f"{v:.6g}"] for k, v in means.items())
                 log_sums.clear()
                 log_counts.clear()
                 progress.update(step, step / (time.perf_counter() - start))
             if step % spec.eval_every == 0 or step == spec.steps:
                 do_eval()
+    except _Stop as stop:
+        status, stop_reason = stop.status, stop.reason
     except KeyboardInterrupt:
         status = "interrupted"
         # Keep what was learned: one more checkpoint at the step reached.
@@ -340,11 +372,13 @@ def train(spec: RunSpec) -> RunResult:
         progress.close()
         metrics_fh.close()
         episodes_fh.close()
+        diagnostics_fh.close()
         tb.close()
         env.close()
         eval_env.close()
 
-    summary = _write_summary(spec, status, step, metrics, time.perf_counter() - start)
+    summary = _write_summary(spec, status, step, metrics, time.perf_counter() - start,
+                             stop_reason)
     return RunResult(spec, agent, status, step, metrics, summary)
 
 
@@ -362,13 +396,15 @@ def _stop_on_sigterm():
 
 
 def _write_summary(spec: RunSpec, status: str, steps_done: int,
-                   metrics: list[dict[str, float]], wall: float) -> dict[str, Any]:
+                   metrics: list[dict[str, float]], wall: float,
+                   stop_reason: str | None = None) -> dict[str, Any]:
     from safedrl.reports import plot_learning_curves
 
     steps = [m["step"] for m in metrics]
     returns = [m["return_mean"] for m in metrics]
     summary = {
-        "status": status, "agent": spec.agent, "env": spec.env, "seed": spec.seed,
+        "status": status, "stop_reason": stop_reason, "agent": spec.agent, "env": spec.env,
+        "seed": spec.seed,
         "steps_done": steps_done, "steps_budget": spec.steps, "wall_s": round(wall, 3),
         "reward_threshold": spec.threshold,
         "interactions_to_convergence": (interactions_to_convergence(steps, returns,

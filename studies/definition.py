@@ -6,9 +6,11 @@
     steps = 20000          # training budget of each run
     seeds = 1              # runs per trial (seeds 0 … seeds-1); the trial's value is their mean
     sampler = "grid"       # grid, tpe or random
+    pruner = "none"        # none, median or hyperband (on the periodic evaluation returns)
     trials = 0             # tpe and random only (required there); the grid runs every point
     epsilon = 0.05         # safety level of the constraint
     eval_episodes = 10     # episodes of each periodic evaluation during training
+    eval_every = 1000      # env steps between them (default steps/20); the pruner sees each
     certify_episodes = 100 # episodes of the final evaluation that gives value, cost and bound
 
     [fixed]                # agent config fields held fixed over the study
@@ -34,8 +36,9 @@ from safedrl.errors import UsageError
 from safedrl.training import build_config
 
 SAMPLERS = ("grid", "tpe", "random")
-STUDY_KEYS = {"agent", "env", "steps", "seeds", "sampler", "trials", "epsilon", "eval_episodes",
-              "certify_episodes", "description"}
+PRUNERS = ("none", "median", "hyperband")
+STUDY_KEYS = {"agent", "env", "steps", "seeds", "sampler", "pruner", "trials", "epsilon",
+              "eval_episodes", "eval_every", "certify_episodes", "description"}
 
 
 @dataclass(frozen=True)
@@ -57,9 +60,11 @@ class StudyDef:
     steps: int
     seeds: int = 1
     sampler: str = "grid"
+    pruner: str = "none"
     trials: int = 0
     epsilon: float = 0.05
     eval_episodes: int = 10
+    eval_every: int | None = None  # env steps between evaluations (default steps/20)
     certify_episodes: int = 100
     description: str = ""
     fixed: dict[str, Any] = field(default_factory=dict)
@@ -108,15 +113,19 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
     agent = study["agent"]
     if agent not in AGENTS:
         raise UsageError(f"unknown agent {agent!r}; allowed: {', '.join(AGENTS)}")
-    for key in ("steps", "seeds", "trials", "eval_episodes", "certify_episodes"):
+    for key in ("steps", "seeds", "trials", "eval_episodes", "eval_every", "certify_episodes"):
         if key in study and (not isinstance(study[key], int) or isinstance(study[key], bool)):
             raise _fail(path, f"[study] {key} must be an integer, got {study[key]!r}")
     if (study["steps"] <= 0 or study.get("seeds", 1) <= 0 or study.get("trials", 0) < 0
-            or study.get("eval_episodes", 10) <= 0 or study.get("certify_episodes", 100) <= 0):
+            or study.get("eval_episodes", 10) <= 0 or study.get("certify_episodes", 100) <= 0
+            or study.get("eval_every", 1) <= 0):
         raise _fail(path, "steps, seeds and episode counts must be positive, trials >= 0")
     sampler = study.get("sampler", "grid")
     if sampler not in SAMPLERS:
         raise _fail(path, f"sampler {sampler!r} unknown; allowed: {', '.join(SAMPLERS)}")
+    pruner = study.get("pruner", "none")
+    if pruner not in PRUNERS:
+        raise _fail(path, f"pruner {pruner!r} unknown; allowed: {', '.join(PRUNERS)}")
 
     fields = config_fields(AGENTS[agent].Config)
     fixed = dict(data.get("fixed", {}))
@@ -132,6 +141,9 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
             values = spec["values"]
             if not isinstance(values, list) or not values:
                 raise _fail(path, f"[space.{name}] values must be a non-empty list")
+            # A topology given as a TOML array becomes "512,256,128": Optuna's categorical
+            # choices must be scalars (and strings read well in the dashboard).
+            values = [",".join(map(str, v)) if isinstance(v, list) else v for v in values]
             for v in values:  # each value must be valid for the field
                 apply_overrides(base, {name: v}, f"{agent} config")
             space.append(Param(name, values=tuple(values)))
@@ -155,6 +167,7 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
                           "per point")
     return StudyDef(name=path.stem, path=path, agent=agent, env=study["env"],
                     steps=study["steps"], seeds=study.get("seeds", 1), sampler=sampler,
+                    pruner=pruner, eval_every=study.get("eval_every"),
                     trials=study.get("trials", 0), epsilon=float(study.get("epsilon", 0.05)),
                     eval_episodes=study.get("eval_episodes", 10),
                     certify_episodes=study.get("certify_episodes", 100),

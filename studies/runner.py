@@ -1,33 +1,58 @@
 """Running a study with Optuna: one trial trains the agent on each of its seeds.
 
-The trial's value is the mean final evaluation return; its safety constraint, stored for
-Optuna's constraints mechanism, is (violation bound − ε), so the best trial reported is the best
-*safe* one. A study is named from its definition, agent and env, and running the same command
-again resumes it: finished trials are kept, interrupted or failed ones are run again.
+The trial's value is the mean final return over its seeds, each certified on
+``certify_episodes`` fresh episodes; its safety constraint, stored for Optuna's constraints
+mechanism, is (violation bound − ε), so the best trial reported is the best *safe* one. Every
+periodic evaluation is reported to Optuna as an intermediate value (at the trial's cumulative
+env step over its seeds), so the study's pruner can stop a bad trial early.
+
+How the work is shared, on one machine or many:
+
+- Before any worker starts, the study's missing trials are put in Optuna's queue: one per grid
+  point not yet finished, or as many empty ones as a TPE or random study still needs (the
+  sampler fills them in when a worker takes one). Running the same command again resumes: it
+  queues only what is neither finished nor queued nor running.
+- A worker takes queued trials until none is left and none is running elsewhere. ``--workers W``
+  starts W worker processes; another machine with the same RDB URL (PostgreSQL) runs its own.
+- Each running trial sends a heartbeat. A worker that dies (SIGKILL, a lost machine) stops
+  beating; after the grace period another worker marks its trial failed, and Optuna's retry
+  callback queues the same parameters again, so the study still completes and a finished trial
+  is never lost (it is in the storage the moment it finishes).
+- A diverging trial (a non-finite loss or return) is ended as *pruned* with the reason in its
+  ``failure`` attribute: the same parameters would diverge again, so a resume does not rerun it.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
+import multiprocessing
+import os
+import socket
+import sys
 import time
-import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import optuna
+from optuna.trial import TrialState
 
 from controllers import make_controller
 from envs import make_env
 from safedrl.errors import UsageError
 from safedrl.evaluation import evaluate
+from safedrl.seeding import single_thread_torch
 from safedrl.training import prepare_run, train
 from studies.definition import StudyDef
+from studies.storage import DEFAULT_HEARTBEAT_S, DEFAULT_STORAGE, artifact_dir, open_storage
 
-DEFAULT_STORAGE = "sqlite:///safedrl-studies.db"
+__all__ = ["DEFAULT_STORAGE", "artifact_dir", "open_storage", "run_study", "study_name"]
+
 CONSTRAINT_ATTR = "constraint"
 CERTIFY_SEED = 2_000_000  # final evaluation episodes, apart from training and periodic evals
+DONE = (TrialState.COMPLETE, TrialState.PRUNED)
+LIVE = (TrialState.WAITING, TrialState.RUNNING)
 
 
 def study_name(defn: StudyDef) -> str:
@@ -43,26 +68,26 @@ def is_safe_trial(trial: optuna.trial.FrozenTrial) -> bool:
     return all(c <= 0 for c in _constraints(trial))
 
 
-def open_storage(url: str) -> optuna.storages.BaseStorage:
-    """Optuna storage from a URL; a UsageError when it cannot be reached."""
-    # Heartbeats (which mark trials of dead workers failed) are flagged experimental by Optuna.
-    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
-    try:
-        if url.endswith(".log") or url.startswith("journal:"):
-            from optuna.storages.journal import JournalFileBackend
-
-            return optuna.storages.JournalStorage(JournalFileBackend(url.removeprefix("journal:")))
-        return optuna.storages.RDBStorage(url, heartbeat_interval=60, grace_period=180)
-    except Exception as exc:
-        first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
-        raise UsageError(f"cannot open study storage {url!r}: {first}") from None
+def _skipped(trial: optuna.trial.FrozenTrial) -> bool:
+    return "skipped" in trial.user_attrs
 
 
 def _sampler(defn: StudyDef) -> optuna.samplers.BaseSampler:
     if defn.sampler == "tpe":
         return optuna.samplers.TPESampler(seed=0, constraints_func=_constraints)
-    # The grid is enqueued point by point (see run_study), so any sampler serves it.
+    # Grid points arrive as queued trials with fixed parameters, so any sampler serves them.
     return optuna.samplers.RandomSampler(seed=0)
+
+
+def _pruner(defn: StudyDef) -> optuna.pruners.BasePruner:
+    if defn.pruner == "median":
+        # Compare only after a quarter of the first seed's budget, against two finished trials.
+        return optuna.pruners.MedianPruner(n_startup_trials=2,
+                                           n_warmup_steps=max(1, defn.steps // 4))
+    if defn.pruner == "hyperband":
+        return optuna.pruners.HyperbandPruner(min_resource=max(1, defn.steps // 4),
+                                              max_resource=defn.steps * defn.seeds)
+    return optuna.pruners.NopPruner()
 
 
 def _suggest(trial: optuna.Trial, defn: StudyDef) -> dict[str, Any]:
@@ -77,22 +102,63 @@ def _suggest(trial: optuna.Trial, defn: StudyDef) -> dict[str, Any]:
     return params
 
 
-def _objective(defn: StudyDef, name: str, runs_root: Path, progress: bool):
+def _grid_points(defn: StudyDef) -> list[dict[str, Any]]:
+    import itertools
+
+    return [dict(zip(defn.grid, combo, strict=True))
+            for combo in itertools.product(*defn.grid.values())]
+
+
+def _queued_params(trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
+    return trial.params or trial.system_attrs.get("fixed_params", {})
+
+
+def _log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, artifacts: Path
+               ) -> Callable[[optuna.Trial], float]:
     def objective(trial: optuna.Trial) -> float:
+        if not trial.user_attrs.get("queued"):
+            # Another worker took the last queued trial between our look and our ask.
+            trial.set_user_attr("skipped", "no queued trial was left for this worker")
+            raise optuna.TrialPruned("skipped")
         params = _suggest(trial, defn)
+        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
         overrides = {**defn.fixed, **params}
         returns, costs, bounds, violations, conv, dirs = [], [], [], [], [], []
         start = time.perf_counter()
-        for seed in range(defn.seeds):
-            out = runs_root / name.replace(":", "_") / f"trial{trial.number:04d}" / f"seed{seed}"
-            if out.exists():  # left by an interrupted earlier attempt of this trial number
-                out = out.with_name(f"seed{seed}-{int(time.time())}")
-            spec = prepare_run(defn.agent, defn.env, defn.steps, seed, overrides=overrides,
-                               out=out, eval_episodes=defn.eval_episodes, progress=progress,
+        for index in range(defn.seeds):
+            out = runs_root / name.replace(":", "_") / f"trial{trial.number:04d}" / f"seed{index}"
+            spec = prepare_run(defn.agent, defn.env, defn.steps, index, overrides=overrides,
+                               out=out, eval_every=defn.eval_every,
+                               eval_episodes=defn.eval_episodes, progress=progress,
                                env_maker=make_env, backup_maker=make_controller)
-            result = train(spec)
-            if result.status != "finished":
+            offset = index * defn.steps
+
+            def report(row: dict[str, float], offset: int = offset) -> str | None:
+                step = offset + int(row["step"])
+                if math.isfinite(row["return_mean"]):
+                    trial.report(row["return_mean"], step)
+                if trial.should_prune():
+                    return (f"pruned at step {step:,} of {defn.steps * defn.seeds:,}: "
+                            f"return {row['return_mean']:.1f}")
+                return None
+
+            result = train(spec, on_eval=report)
+            dirs.append(str(out))
+            trial.set_user_attr("run_dirs", dirs)
+            _upload_curves(trial, out, artifacts)
+            if result.status == "interrupted":
                 raise KeyboardInterrupt
+            if result.status in ("pruned", "diverged"):
+                reason = result.summary["stop_reason"]
+                if result.status == "diverged":
+                    trial.set_user_attr("failure", f"diverged: {reason} (seed {index})")
+                trial.set_user_attr("stop_reason", reason)
+                trial.set_user_attr("wall_s", round(time.perf_counter() - start, 2))
+                raise optuna.TrialPruned(reason)
             # Certify the final policy on enough episodes for the bound to mean something
             # (0 violations in 59 episodes are needed to show P(violation) <= 0.05), on the
             # env as the agent is deployed: behind its shield when its config has one.
@@ -105,7 +171,6 @@ def _objective(defn: StudyDef, name: str, runs_root: Path, progress: bool):
             bounds.append(final["violation_bound"])
             violations.append(int(final["violations"]))
             conv.append(result.summary["interactions_to_convergence"])
-            dirs.append(str(out))
         value = float(np.mean(returns))
         bound = float(np.max(bounds))
         trial.set_user_attr("cost_mean", float(np.mean(costs)))
@@ -113,27 +178,30 @@ def _objective(defn: StudyDef, name: str, runs_root: Path, progress: bool):
         trial.set_user_attr("violations", violations)
         trial.set_user_attr("interactions_to_convergence", conv)
         trial.set_user_attr("wall_s", round(time.perf_counter() - start, 2))
-        trial.set_user_attr("run_dirs", dirs)
         trial.set_user_attr(CONSTRAINT_ATTR, [bound - defn.epsilon])
         if not math.isfinite(value):
-            trial.set_user_attr("failure", "diverged: non-finite evaluation return")
-            raise optuna.TrialPruned("diverged: non-finite evaluation return")
+            trial.set_user_attr("failure", "diverged: non-finite certified return")
+            raise optuna.TrialPruned("diverged: non-finite certified return")
         return value
 
     return objective
 
 
-def run_study(defn: StudyDef, storage: str | optuna.storages.BaseStorage = DEFAULT_STORAGE,
-              runs_root: str | Path = "runs/studies", progress: bool = True) -> optuna.Study:
-    """Create or resume the study and run its remaining trials; ``storage`` is a URL or an
-    already opened storage."""
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    if isinstance(storage, str):
-        storage = open_storage(storage)
-    name = study_name(defn)
-    study = optuna.create_study(study_name=name, storage=storage, sampler=_sampler(defn),
-                                direction="maximize", load_if_exists=True)
+def _upload_curves(trial: optuna.Trial, run_dir: Path, artifacts: Path) -> None:
+    """The run's learning curve and metrics, attached to the trial for the dashboard."""
+    from optuna.artifacts import FileSystemArtifactStore, upload_artifact
+
+    artifacts.mkdir(parents=True, exist_ok=True)
+    store = FileSystemArtifactStore(str(artifacts))
+    for name in ("learning_curve.png", "metrics.csv"):
+        path = run_dir / name
+        if path.is_file():
+            upload_artifact(artifact_store=store, file_path=str(path), study_or_trial=trial)
+
+
+def _check_budget(study: optuna.Study, defn: StudyDef, name: str) -> None:
     budget = {"steps": defn.steps, "seeds": defn.seeds, "eval_episodes": defn.eval_episodes,
+              "eval_every": defn.eval_every,
               "certify_episodes": defn.certify_episodes, "epsilon": defn.epsilon,
               "fixed": {k: str(v) for k, v in sorted(defn.fixed.items())}}
     stored = study.user_attrs.get("budget")
@@ -142,41 +210,201 @@ def run_study(defn: StudyDef, storage: str | optuna.storages.BaseStorage = DEFAU
                          if stored.get(k) != v)
         raise UsageError(f"study {name!r} in this storage was run with other settings: {diff}; "
                          "run it with the same settings to resume, or give another --storage")
-    study.set_user_attr("budget", budget)
-    study.set_user_attr("definition", str(defn.path))
-    objective = _objective(defn, name, Path(runs_root), progress)
-    done_states = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+    if stored is None:
+        study.set_user_attr("budget", budget)
+        study.set_user_attr("definition", str(defn.path))
+
+
+def queue_missing_trials(study: optuna.Study, defn: StudyDef) -> int:
+    """Queue what the study still needs (see the module docstring); returns how many."""
+    from optuna.storages import fail_stale_trials
+
+    fail_stale_trials(study)  # a dead worker's trial is failed and queued again first
+    trials = [t for t in study.get_trials(deepcopy=False) if not _skipped(t)]
     if defn.sampler == "grid":
-        finished = [t.params for t in study.get_trials(deepcopy=False, states=done_states)]
-        for combo in itertools.product(*defn.grid.values()):
-            point = dict(zip(defn.grid, combo, strict=True))
-            if point in finished:
-                continue
-            study.enqueue_trial(point)
-            study.optimize(objective, n_trials=1)
+        taken = [_queued_params(t) for t in trials if t.state in DONE or t.state in LIVE]
+        missing = [p for p in _grid_points(defn) if p not in taken]
+        for point in missing:
+            study.enqueue_trial(point, user_attrs={"queued": True})
+        return len(missing)
+    n = defn.n_trials - sum(t.state in DONE or t.state in LIVE for t in trials)
+    for _ in range(max(0, n)):
+        study.enqueue_trial({}, user_attrs={"queued": True})
+    return max(0, n)
+
+
+def unfinished(study: optuna.Study, defn: StudyDef) -> int:
+    """Trials the study still needs: grid points, or TPE/random trials, not yet finished."""
+    trials = [t for t in study.get_trials(deepcopy=False) if not _skipped(t)]
+    if defn.sampler == "grid":
+        done = [t.params for t in trials if t.state in DONE]
+        return sum(p not in done for p in _grid_points(defn))
+    return max(0, defn.n_trials - sum(t.state in DONE for t in trials))
+
+
+def _states(study: optuna.Study) -> dict[TrialState, int]:
+    counts: dict[TrialState, int] = {}
+    for t in study.get_trials(deepcopy=False):
+        counts[t.state] = counts.get(t.state, 0) + 1
+    return counts
+
+
+def work(study: optuna.Study, defn: StudyDef, runs_root: Path, progress: bool,
+         artifacts: Path, heartbeat: bool, label: str = "") -> int:
+    """Take queued trials until none is queued or running; returns how many this one ran."""
+    from optuna.storages import fail_stale_trials
+
+    name = study.study_name
+    objective = _objective(defn, name, runs_root, progress, artifacts)
+    ran = 0
+    while True:
+        states = _states(study)
+        if states.get(TrialState.WAITING):
+            study.optimize(objective, n_trials=1, catch=(Exception,))
+            ran += 1
+            _log_trial(study, label)
+            continue
+        if not states.get(TrialState.RUNNING) or not heartbeat:
+            return ran
+        # Another worker's trial is running: if that worker died, its heartbeat stops, the
+        # trial is failed and queued again here, and this worker runs it.
+        time.sleep(1.0)
+        fail_stale_trials(study)
+
+
+def _log_trial(study: optuna.Study, label: str) -> None:
+    mine = [t for t in study.get_trials(deepcopy=False)
+            if t.state != TrialState.WAITING and t.user_attrs.get("worker", "").endswith(
+                f":{os.getpid()}")]
+    if not mine:
+        return
+    t = max(mine, key=lambda t: t.number)
+    state = _state_name(t)
+    value = f"return {t.value:.1f}" if t.value is not None else t.user_attrs.get(
+        "failure", t.user_attrs.get("stop_reason", ""))
+    _log(f"{label}trial {t.number} {t.params}: {state}, {value} "
+         f"({t.user_attrs.get('wall_s', 0):.0f} s)")
+
+
+def _worker_main(defn: StudyDef, url: str, runs_root: str, heartbeat_s: float,
+                 index: int) -> None:
+    single_thread_torch()
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    storage = open_storage(url, heartbeat_s)
+    study = optuna.load_study(study_name=study_name(defn), storage=storage,
+                              sampler=_sampler(defn), pruner=_pruner(defn))
+    try:
+        work(study, defn, Path(runs_root), False, artifact_dir(url),
+             isinstance(storage, optuna.storages.RDBStorage), label=f"[worker {index}] ")
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+def run_study(defn: StudyDef, storage: str = DEFAULT_STORAGE,
+              runs_root: str | Path = "runs/studies", progress: bool = True,
+              workers: int = 1, heartbeat_s: float = DEFAULT_HEARTBEAT_S) -> optuna.Study:
+    """Create or resume the study, queue its missing trials and run them with ``workers``
+    processes (1: in this process)."""
+    if workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {workers}")
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    opened = open_storage(storage, heartbeat_s)
+    name = study_name(defn)
+    study = optuna.create_study(study_name=name, storage=opened, sampler=_sampler(defn),
+                                pruner=_pruner(defn), direction="maximize",
+                                load_if_exists=True)
+    _check_budget(study, defn, name)
+    queue_missing_trials(study, defn)
+    heartbeat = isinstance(opened, optuna.storages.RDBStorage)
+    if workers == 1:
+        work(study, defn, Path(runs_root), progress, artifact_dir(storage), heartbeat)
     else:
-        finished = len(study.get_trials(deepcopy=False, states=done_states))
-        if finished < defn.n_trials:
-            study.optimize(objective, n_trials=defn.n_trials - finished)
+        _run_workers(defn, storage, runs_root, heartbeat_s, workers)
+    write_study_note(study, defn)
     return study
 
 
+def _run_workers(defn: StudyDef, url: str, runs_root: str | Path, heartbeat_s: float,
+                 workers: int) -> None:
+    # spawn, not fork: torch and PyBullet hold threads and state a fork would copy half-made.
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_worker_main, args=(defn, url, str(runs_root), heartbeat_s, i),
+                         name=f"study-worker-{i}") for i in range(workers)]
+    for p in procs:
+        p.start()
+    _log(f"started {workers} workers: pids {', '.join(str(p.pid) for p in procs)}")
+    try:
+        for p in procs:
+            p.join()
+    except KeyboardInterrupt:
+        for p in procs:
+            p.join(timeout=30)
+        raise
+    for i, p in enumerate(procs):
+        if p.exitcode:
+            how = f"signal {-p.exitcode}" if p.exitcode < 0 else f"exit status {p.exitcode}"
+            _log(f"worker {i} (pid {p.pid}) ended with {how}; its trial is run again by a "
+                 "worker still alive, or by running the same command again")
+
+
+def write_study_note(study: optuna.Study, defn: StudyDef) -> None:
+    """The study's definition and best safe trial as the markdown note the dashboard shows."""
+    from optuna_dashboard import save_note
+
+    save_note(study, study_note(study, defn))
+
+
+def study_note(study: optuna.Study, defn: StudyDef) -> str:
+    rows = trial_rows(study)
+    best = best_safe_trial(study)
+    lines = [f"# {study.study_name}", "", defn.description or "", "",
+             f"- definition: `{defn.path}`",
+             f"- agent `{defn.agent}` on `{defn.env}`, {defn.steps:,} steps × {defn.seeds} "
+             f"seed(s) per trial, sampler {defn.sampler}, pruner {defn.pruner}",
+             f"- fixed: {defn.fixed or 'nothing'}",
+             "- space: " + "; ".join(
+                 f"{p.name} ∈ {list(p.values)}" if p.values is not None else
+                 f"{p.name} ∈ [{p.low}, {p.high}]{' (log)' if p.log else ''}"
+                 for p in defn.space),
+             f"- safety: ε = {defn.epsilon}, certified on {defn.certify_episodes} episodes "
+             "per seed", ""]
+    if best is None:
+        lines.append(f"**No safe trial** (violation bound ≤ {defn.epsilon}) among "
+                     f"{len(rows)} finished.")
+    else:
+        lines.append(f"**Best safe trial**: #{best.number} {best.params}, return "
+                     f"{best.value:.1f}, P(violation) ≤ "
+                     f"{best.user_attrs['violation_bound']:.3f}.")
+    return "\n".join(lines) + "\n"
+
+
+def _state_name(t: optuna.trial.FrozenTrial) -> str:
+    if "failure" in t.user_attrs and t.user_attrs["failure"].startswith("diverged"):
+        return "diverged"
+    return t.state.name.lower()
+
+
 def trial_rows(study: optuna.Study) -> list[dict[str, Any]]:
+    """One row per finished trial (complete, pruned or diverged), for tables and reports."""
     rows = []
     for t in study.get_trials(deepcopy=False):
-        if t.state not in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED):
+        if t.state not in DONE or _skipped(t):
             continue
-        rows.append({"trial": t.number, **t.params, "state": t.state.name.lower(),
-                     "return": t.value, "cost": t.user_attrs.get("cost_mean"),
-                     "bound": t.user_attrs.get("violation_bound"), "safe": is_safe_trial(t),
+        rows.append({"trial": t.number, **t.params, "state": _state_name(t),
+                     # a pruned trial's value is its last evaluation; a diverged one has none
+                     "return": None if _state_name(t) == "diverged" else t.value,
+                     "cost": t.user_attrs.get("cost_mean"),
+                     "bound": t.user_attrs.get("violation_bound"),
+                     "safe": is_safe_trial(t) if t.state == TrialState.COMPLETE else None,
                      "steps_to_threshold": ", ".join(
                          "not reached" if c is None else f"{c:,}"
                          for c in t.user_attrs.get("interactions_to_convergence", [])),
-                     "wall_s": t.user_attrs.get("wall_s")})
+                     "wall_s": t.user_attrs.get("wall_s"),
+                     "note": t.user_attrs.get("failure") or t.user_attrs.get("stop_reason", "")})
     return rows
 
 
 def best_safe_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
-    safe = [t for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    safe = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
             if is_safe_trial(t)]
     return max(safe, key=lambda t: t.value) if safe else None

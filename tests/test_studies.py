@@ -66,11 +66,11 @@ def test_interrupted_study_resumes_to_completion(in_tmp, monkeypatch):
     real_train = runner.train
     calls = {"n": 0}
 
-    def flaky_train(spec):
+    def flaky_train(spec, **kwargs):
         calls["n"] += 1
         if calls["n"] == 3:
             raise KeyboardInterrupt
-        return real_train(spec)
+        return real_train(spec, **kwargs)
 
     monkeypatch.setattr(runner, "train", flaky_train)
     with pytest.raises(KeyboardInterrupt):

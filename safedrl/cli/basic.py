@@ -92,13 +92,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     result = train(spec)
     final = result.summary["final_eval"] or {}
     conv = result.summary["interactions_to_convergence"]
+    if result.summary.get("stop_reason"):
+        print(f"stopped early: {result.summary['stop_reason']}")
     print(f"{result.status}: {result.steps_done:,} steps in {result.summary['wall_s']:.1f} s; "
           f"final eval return {final.get('return_mean', math.nan):.1f}, cost "
           f"{final.get('cost_mean', math.nan):.2f}, P(violation) ≤ "
           f"{final.get('violation_bound', math.nan):.3f}; interactions to convergence "
           f"({spec.threshold}): {conv if conv is not None else 'not reached'}")
     print(f"run folder: {spec.run_dir}")
-    return 130 if result.status == "interrupted" else 0
+    return {"interrupted": 130, "diverged": 1}.get(result.status, 0)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:

@@ -1,4 +1,4 @@
-"""``safedrl study``: run or resume an Optuna study."""
+"""``safedrl study``: run or resume an Optuna study; ``safedrl dashboard``: look at them."""
 
 from __future__ import annotations
 
@@ -18,11 +18,33 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--env")
     s.add_argument("--steps", type=count)
     s.add_argument("--seeds", type=count, help="training seeds per trial")
-    s.add_argument("--trials", type=count)
+    s.add_argument("--trials", type=count, help="trials of a tpe or random study")
     s.add_argument("--storage", help="Optuna storage URL (default sqlite:///safedrl-studies.db "
-                   "in the working folder; any RDB URL, or a journal file *.log)")
+                   "in the working folder; any RDB URL such as postgresql://…, shared by the "
+                   "workers of several machines; or a journal file *.log)")
+    s.add_argument("--workers", type=count, default=1,
+                   help="worker processes on this machine, sharing the storage (default 1)")
+    s.add_argument("--heartbeat", type=float, default=60.0, metavar="SECONDS",
+                   help="a running trial's heartbeat; a worker silent for 3 beats is taken "
+                   "for dead and its trial is run again (RDB storages; default 60)")
+    s.add_argument("--runs", default="runs/studies", help="folder for the trials' run folders")
+    s.add_argument("--report", nargs="?", const="", metavar="DIR",
+                   help="then write the trials table and the figures (curves per swept value, "
+                   "importances, parallel coordinates) to DIR (default runs/studies/<study>/"
+                   "report)")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_study)
+
+    d = sub.add_parser("dashboard", help="optuna-dashboard on the study storage, with each "
+                       "trial's curves and each study's note")
+    d.add_argument("--storage", help="as for `safedrl study` (default "
+                   "sqlite:///safedrl-studies.db)")
+    d.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1: this machine only)")
+    d.add_argument("--port", type=int, default=8080)
+    d.add_argument("--artifacts", help="folder of the trials' curves (default beside the "
+                   "SQLite file, else ./safedrl-artifacts)")
+    d.set_defaults(func=cmd_dashboard)
 
 
 def cmd_study(args: argparse.Namespace) -> int:
@@ -35,41 +57,83 @@ def cmd_study(args: argparse.Namespace) -> int:
         run_study,
         study_name,
         trial_rows,
+        unfinished,
     )
 
     path = STUDIES.get(args.name) or Path(args.name)
     if args.name not in STUDIES and not path.is_file():
         raise UsageError(f"unknown study {args.name!r}; allowed: {', '.join(STUDIES)}, or a "
                          "path to a study TOML file")
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
     defn = load_study(path, {"agent": args.agent, "env": args.env, "steps": args.steps,
                              "seeds": args.seeds, "trials": args.trials})
     from envs import resolve_env_id
 
     resolve_env_id(defn.env)
     url = args.storage or DEFAULT_STORAGE
-    storage = open_storage(url)  # unreachable storage: fail before anything runs
+    open_storage(url, args.heartbeat)  # unreachable storage: fail before anything runs
     print(f"study {study_name(defn)}: {defn.n_trials} trials × {defn.seeds} seed(s) × "
-          f"{defn.steps:,} steps, storage {url}", file=sys.stderr)
-    start = time.perfcounter()
-    study = run_study(defn, storage, progress=not args.quiet)
+          f"{defn.steps:,} steps, {args.workers} worker(s), storage {url}", file=sys.stderr)
+    start = time.perf_counter()
+    study = run_study(defn, url, runs_root=args.runs, progress=not args.quiet,
+                      workers=args.workers, heartbeat_s=args.heartbeat)
+    wall = time.perf_counter() - start
     rows = trial_rows(study)
     from rich.table import Table
 
     from safedrl.reports import terminal
 
-    table = Table(title=f"{study_name(defn)} ({time.perfcounter() - start:.0f} s this run)")
+    table = Table(title=f"{study_name(defn)} ({wall:.0f} s this run)")
     for col in (rows[0] if rows else {"trial": 0}):
         table.add_column(col, justify="right")
     for r in rows:
-        table.add_row(*[f"{v:.4g}" if isinstance(v, float) else str(v) for v in r.values()])
+        table.add_row(*["—" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
+                        for v in r.values()])
     terminal().print(table)
     best = best_safe_trial(study)
     if best is None:
-        print(f"no trial is safe at ε = {defn.epsilon} (violation bound ≤ ε); see the cost "
+        print(f"no trial is safe at ε = {defn.epsilon} (violation bound ≤ ε); see the bound "
               "column")
     else:
         print(f"best safe trial: #{best.number} {best.params} return {best.value:.1f}, "
               f"P(violation) ≤ {best.user_attrs['violation_bound']:.3f}")
+    if args.report is not None:
+        from studies.report import study_report
+
+        out = Path(args.report) if args.report else (
+            Path(args.runs) / study_name(defn).replace(":", "_") / "report")
+        files = study_report(study, out)
+        print("report: " + ", ".join(str(f) for f in files))
+    left = unfinished(study, defn)
+    if left:
+        print(f"safedrl: {left} trial(s) did not finish (their errors are above); run the "
+              "same command again to retry them", file=sys.stderr)
+        return 1
     return 0
 
 
+def cmd_dashboard(args: argparse.Namespace) -> int:
+    from studies.storage import DEFAULT_STORAGE, artifact_dir, open_storage
+
+    url = args.storage or DEFAULT_STORAGE
+    if url.startswith("sqlite:///") and not Path(url.removeprefix("sqlite:///")).is_file():
+        raise UsageError(f"no study storage at {url!r}: run `safedrl study …` first, or give "
+                         "--storage")
+    if not 0 < args.port < 65536:
+        raise UsageError(f"--port must lie in 1..65535, got {args.port}")
+    storage = open_storage(url)
+    from optuna.artifacts import FileSystemArtifactStore
+    from optuna_dashboard import run_server
+
+    artifacts = Path(args.artifacts) if args.artifacts else artifact_dir(url)
+    artifacts.mkdir(parents=True, exist_ok=True)
+    print(f"optuna-dashboard on http://{args.host}:{args.port}/ (storage {url}, curves in "
+          f"{artifacts}); Ctrl-C stops it", file=sys.stderr)
+    try:
+        run_server(storage, host=args.host, port=args.port,
+                   artifact_store=FileSystemArtifactStore(str(artifacts)))
+    except OSError as exc:
+        raise UsageError(f"cannot serve on {args.host}:{args.port}: {exc.strerror or exc}"
+                         ) from None
+    return 0

@@ -1,0 +1,179 @@
+"""A study's figures, redrawn from its own runs: the robotics report's curves per swept value
+(mean evaluation return, evaluation cost, actor and critic loss against env steps), and
+Optuna's parameter importances and parallel coordinates over the finished trials.
+
+Each trial's curve is the mean over its seeds at each evaluation step, read from the run
+folders the trial recorded (``metrics.csv`` and ``diagnostics.csv``).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import warnings
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import optuna
+from optuna.trial import TrialState
+
+from safedrl.metrics import read_metrics
+from studies.runner import DONE, trial_rows
+
+# Loss keys the agents log, in the order they are drawn: (actor-side, critic-side).
+LOSS_KEYS = (("actor_loss", "policy_loss"), ("critic_loss", "value_loss"))
+
+
+def _read_diagnostics(path: Path) -> dict[str, list[tuple[int, float]]]:
+    series: dict[str, list[tuple[int, float]]] = defaultdict(list)
+    if not path.is_file():
+        return series
+    with open(path, newline="") as fh:
+        for row in csv.DictReader(fh):
+            series[row["key"]].append((int(row["step"]), float(row["value"])))
+    return series
+
+
+def _mean_curve(curves: list[dict[int, float]]) -> tuple[list[int], list[float]]:
+    """The mean over seeds at each step every seed reached (a pruned seed ends early)."""
+    if not curves:
+        return [], []
+    steps = sorted(set.intersection(*(set(c) for c in curves)))
+    return steps, [float(np.mean([c[s] for c in curves])) for s in steps]
+
+
+def trial_curves(trial: optuna.trial.FrozenTrial) -> dict[str, tuple[list[int], list[float]]]:
+    """Mean-over-seeds curves of one trial: return, cost, and its actor and critic losses."""
+    per_seed: dict[str, list[dict[int, float]]] = defaultdict(list)
+    for run in trial.user_attrs.get("run_dirs", []):
+        run_dir = Path(run)
+        if (run_dir / "metrics.csv").is_file():
+            rows = read_metrics(run_dir / "metrics.csv")
+            per_seed["return"].append({int(r["step"]): r["return_mean"] for r in rows})
+            per_seed["cost"].append({int(r["step"]): r["cost_mean"] for r in rows})
+        diag = _read_diagnostics(run_dir / "diagnostics.csv")
+        for panel, keys in zip(("actor loss", "critic loss"), LOSS_KEYS, strict=True):
+            for key in keys:
+                if key in diag:
+                    per_seed[panel].append(dict(diag[key]))
+                    break
+    return {name: _mean_curve(curves) for name, curves in per_seed.items()}
+
+
+def _label(trial: optuna.trial.FrozenTrial, swept: list[str]) -> str:
+    values = ", ".join(f"{k}={_short(trial.params[k])}" for k in swept if k in trial.params)
+    return values if len(swept) == 1 else f"#{trial.number} {values}"
+
+
+def _short(value: Any) -> str:
+    return f"{value:.3g}" if isinstance(value, float) else str(value)
+
+
+def plot_curves(study: optuna.Study, path: Path, title: str) -> int:
+    """Four panels over env steps, one line per finished trial; returns the lines drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    trials = [t for t in study.get_trials(deepcopy=False, states=DONE)
+              if "skipped" not in t.user_attrs]
+    swept = sorted({k for t in trials for k in t.params})
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharex=True)
+    panels = {"return": axes[0, 0], "cost": axes[0, 1], "actor loss": axes[1, 0],
+              "critic loss": axes[1, 1]}
+    drawn = 0
+    for i, t in enumerate(sorted(trials, key=lambda t: [str(t.params.get(k)) for k in swept])):
+        curves = trial_curves(t)
+        style = "-" if t.state == TrialState.COMPLETE else ":"  # pruned or diverged: dotted
+        label = _label(t, swept) + ("" if t.state == TrialState.COMPLETE else
+                                    f" ({t.user_attrs.get('failure', 'pruned')[:20]})")
+        for name, ax in panels.items():
+            steps, values = curves.get(name, ([], []))
+            if steps:
+                ax.plot(steps, values, style, color=f"C{i % 10}", marker="o", ms=2.5,
+                        label=label)
+        drawn += bool(curves.get("return", ([], []))[0])
+    ylabels = {"return": "mean evaluation return", "cost": "mean evaluation cost / episode",
+               "actor loss": "actor loss", "critic loss": "critic loss"}
+    for name, ax in panels.items():
+        ax.set_title(name)
+        ax.set_ylabel(ylabels[name])
+        ax.grid(alpha=0.3)
+        if not ax.lines:
+            ax.text(0.5, 0.5, "not logged by this agent", ha="center", va="center",
+                    transform=ax.transAxes, color="grey")
+    for ax in axes[1]:
+        ax.set_xlabel("env steps (cumulative over a trial's seeds)")
+    axes[0, 0].legend(fontsize=8, loc="best")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return drawn
+
+
+def plot_optuna(study: optuna.Study, out: Path) -> list[Path]:
+    """Optuna's importance and parallel-coordinate plots, where the trials allow them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from optuna.visualization import matplotlib as ovm
+
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    written = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Optuna flags its matplotlib backend experimental
+        for name, draw, needs in (("importance.png", ovm.plot_param_importances, 2),
+                                  ("parallel.png", ovm.plot_parallel_coordinate, 2)):
+            if len(complete) < needs:
+                continue
+            try:
+                ax = draw(study)
+            except (ValueError, RuntimeError):  # e.g. a single distinct value per parameter
+                continue
+            fig = (ax.flat[0] if isinstance(ax, np.ndarray) else ax).figure
+            fig.set_size_inches(8, 5)
+            fig.tight_layout()
+            fig.savefig(out / name, dpi=110)
+            plt.close(fig)
+            written.append(out / name)
+    return written
+
+
+def write_trials_table(study: optuna.Study, out: Path) -> list[dict[str, Any]]:
+    rows = trial_rows(study)
+    columns: list[str] = []
+    for r in rows:
+        columns += [k for k in r if k not in columns]
+    with open(out / "trials.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=columns)
+        w.writeheader()
+        w.writerows(rows)
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for r in rows:
+        lines.append("| " + " | ".join(_cell(r.get(c)) for c in columns) + " |")
+    (out / "trials.md").write_text(f"# {study.study_name}\n\n" + "\n".join(lines) + "\n")
+    return rows
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, float):
+        return "n/a" if math.isnan(value) else f"{value:.4g}"
+    return str(value)
+
+
+def study_report(study: optuna.Study, out: Path) -> list[Path]:
+    """Write the trials table and every figure into ``out``; returns the files written."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_trials_table(study, out)
+    files = [out / "trials.csv", out / "trials.md"]
+    if plot_curves(study, out / "curves.png", study.study_name):
+        files.append(out / "curves.png")
+    files += plot_optuna(study, out)
+    return files
