@@ -334,8 +334,13 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
                 log_sums["shield_rate"] += info["shield"]
                 log_counts["shield_rate"] += 1
             for key, value in logs.items():
-                if not math.isfinite(value):  # NaN or inf: nothing learned after this counts
-                    raise _Stop("diverged", f"non-finite {key} ({value}) at step {step}")
+                if not math.isfinite(value):
+                    # An infinite value, or a NaN loss, means nothing learned after it counts;
+                    # a NaN elsewhere is an agent's "not measured yet" (a violation rate
+                    # before any episode has ended) and is left out of the means.
+                    if math.isinf(value) or "loss" in key:
+                        raise _Stop("diverged", f"non-finite {key} ({value}) at step {step}")
+                    continue
                 log_sums[key] += value
                 log_counts[key] += 1
             if terminated or truncated:

@@ -74,7 +74,11 @@ def test_compare_trains_and_evaluates_on_the_same_episodes(capsys, in_tmp):
     assert "interactions" not in lines[0]
     for name in ("compare.csv", "compare.md", "compare.json", "compare.png"):
         assert (in_tmp / "cmp" / name).is_file()
-    assert (in_tmp / "cmp" / "runs" / "dqn" / "checkpoint.pt").is_file()
+    run = in_tmp / "cmp" / "runs" / "dqn" / "seed5"  # one folder per training seed
+    assert (run / "checkpoint.pt").is_file()
+    certify = json.loads((run / "certify.json").read_text())
+    assert certify["episodes"] == 4 and certify["seed"] == 5
+    assert certify["return_mean"] == pytest.approx(lines[1]["return_mean"])
 
 
 BAD_INPUTS = [

@@ -120,3 +120,25 @@ def test_a_budget_below_one_rollout_warns(tmp_path, capsys):
     prepare_run("ppo", "cartpole", 1000, seed=0, out=tmp_path / "run", progress=False,
                 tensorboard=False, env_maker=make_env)
     assert "will never update" in capsys.readouterr().err
+
+
+def test_a_nan_loss_ends_the_run_as_diverged(tmp_path):
+    # Adam moves each weight by about lr per step: at 1e30 the Q-values overflow to NaN.
+    spec = prepare_run("dqn", "cartpole", 3000, seed=0, overrides={"lr": "1e30"},
+                       out=tmp_path / "run", progress=False, tensorboard=False,
+                       env_maker=make_env)
+    result = train(spec)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert result.status == summary["status"] == "diverged"
+    assert summary["stop_reason"].startswith("non-finite loss (nan) at step")
+    assert result.steps_done < 3000
+
+
+def test_a_rate_not_measured_yet_is_not_divergence(tmp_path):
+    # TRACE reports its violation rate as NaN until an episode has ended: no divergence.
+    spec = prepare_run("trace", "cartpole", 1100, seed=0, out=tmp_path / "run", progress=False,
+                       tensorboard=False, env_maker=make_env)
+    result = train(spec)
+    assert result.status == "finished" and result.steps_done == 1100
+    rows = (tmp_path / "run" / "diagnostics.csv").read_text().splitlines()
+    assert rows[0] == "step,key,value" and len(rows) > 1 and "nan" not in "".join(rows)

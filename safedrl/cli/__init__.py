@@ -21,12 +21,12 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from safedrl.cli import basic, compare, study
+    from safedrl.cli import basic, compare, report, study
 
     p = _Parser(prog="safedrl", description="Safe deep RL: train agents, evaluate deciders, "
                 "compare them with controllers on the same seeded episodes, run studies.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    for module in (basic, compare, study):
+    for module in (basic, compare, report, study):
         module.add_parsers(sub)
     return p
 
