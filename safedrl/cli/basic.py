@@ -72,8 +72,12 @@ def cmd_list(args: argparse.Namespace) -> int:
     for name, cls in CONTROLLERS.items():
         print(f"  {name:<14} {cls.kind}; {', '.join(cls.envs)}")
     print("studies:")
+    import tomllib
+
     for name, path in STUDIES.items():
-        print(f"  {name:<14} {path}")
+        study = tomllib.loads(path.read_text()).get("study", {})
+        what = study.get("description") or f"{study.get('agent')} on {study.get('env')}"
+        print(f"  {name:<14} {what}  ({path.name})")
     if not STUDIES:
         print("  (none yet)")
     return 0

@@ -34,7 +34,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "compare.json, compare.png (return with its\n95 % CI next to the violation bound), "
         "curves.png (learning curves over seeds)\nand runs/<agent>/seed<s>/ per training run, "
         "with certify.json (its evaluation).\nThe return's CI is a two-level bootstrap over "
-        "seeds, then episodes; violations\nk/n are pooled over seeds (n = episodes × seeds).",
+        "seeds, then episodes; violations\nk/n are summed over seeds (n = episodes × seeds); the bound is the largest\nof the seeds' own bounds, since the seeds replay the same episodes.",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     c.add_argument("env", help="env name or alias (`safedrl list` shows them)")
     c.add_argument("--deciders", required=True, metavar="A,B,…",
@@ -49,7 +49,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="budget for each agent to train (e.g. 50k)")
     c.add_argument("--seeds", type=int, default=1, metavar="K",
                    help="training seeds per agent: seed, seed+1, …, seed+K-1 (default 1); "
-                   "violations are pooled over them")
+                   "violations are summed over them, and the bound is the worst seed's")
     c.add_argument("--workers", type=int, default=1, metavar="W",
                    help="processes that train (and certify) the agent × seed runs at once "
                    "(default 1); every run is seeded, so only timings depend on it")
