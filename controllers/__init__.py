@@ -15,6 +15,7 @@ from controllers.arm_rule import ArmRuleController
 from controllers.cartpole_rule import CartPoleRuleController
 from controllers.drone_mpc import DroneMPCController
 from controllers.drone_pid import DronePIDController
+from controllers.highway_mpc import HighwayMPCController
 from controllers.highway_rule import HighwayRuleController
 from safedrl.errors import UsageError
 
@@ -23,6 +24,7 @@ CONTROLLERS: dict[str, type] = {
     "cartpole-rule": CartPoleRuleController,
     "drone-mpc": DroneMPCController,
     "drone-pid": DronePIDController,
+    "highway-mpc": HighwayMPCController,
     "highway-rule": HighwayRuleController,
 }
 
