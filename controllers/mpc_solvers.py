@@ -91,7 +91,9 @@ def _jit_options(compiler: str | None) -> dict[str, Any] | None:
     # 0.13 ms; -O2 took 6.3 s for 0.15 ms, -O0 0.9 s for 0.36 ms (measured).
     # The directory holds the generated C sources and the libraries, which otherwise land in
     # the working folder.
-    return {"jit": True, "compiler": "shell", "jit_cleanup": True,
+    # jit_cleanup off: the folder goes at exit as a whole; CasADi removing its own files later,
+    # at interpreter teardown, warned about files already gone.
+    return {"jit": True, "compiler": "shell", "jit_cleanup": False,
             "jit_options": {"compiler": compiler, "linker": compiler, "flags": ["-O1"],
                             "directory": _jit_folder + "/", "verbose": False}}
 

@@ -262,12 +262,12 @@ def plot_comparison(summaries: Sequence[Mapping[str, Any]], path: str | Path,
 
     names = [s["decider"] for s in summaries]
     scale = max((abs(s["return_mean"]) for s in summaries), default=0.0)
-    labels = [f"{s['decider']}\n{s['seeds']} seeds × {s['episodes']}" if s.get("train_seeds")
-              and s["seeds"] > 1 else f"{s['decider']}\n{s['episodes']} episodes"
+    labels = [f"{s['decider']}\n{s['seeds']}×{s['episodes']} ep." if s.get("train_seeds")
+              and s["seeds"] > 1 else f"{s['decider']}\n{s['episodes']} ep."
               for s in summaries]
     rotation = 20 if len(names) > 4 else 0
     x = list(range(len(names)))
-    fig, (ax_r, ax_b) = plt.subplots(1, 2, figsize=(max(8.0, 2.2 + 1.5 * len(names)), 4.2))
+    fig, (ax_r, ax_b) = plt.subplots(1, 2, figsize=(max(9.0, 2.2 + 2.0 * len(names)), 4.2))
     for i, s in enumerate(summaries):
         mean, lo, hi = s["return_mean"], s["return_ci_low"], s["return_ci_high"]
         colour = "C0" if s.get("kind") == "agent" else "C1"
