@@ -270,7 +270,9 @@ def pool(outcomes: Sequence[SeedOutcome], epsilon: float,
     # every trained seed was certified.
     bound = max(clopper_pearson_upper(sum(ep.violated for ep in r.episodes), len(r.episodes))
                 for r in results)
-    safety = SafetySummary(n, k, k / n, bound, bound <= epsilon, epsilon, dict(reasons))
+    # A seed that did not finish training was never certified: the row cannot be "Safe".
+    safety = SafetySummary(n, k, k / n, bound, bound <= epsilon and not failed, epsilon,
+                           dict(reasons))
     returns = np.array([ep.ret for ep in episodes])
     low, high = bootstrap_ci([r.returns for r in results])
     ms = np.concatenate([r.decision_seconds for r in results]) * 1e3

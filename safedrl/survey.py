@@ -321,9 +321,11 @@ def convergence_cell(runs: Sequence[Run], resamples: int = DEFAULT_RESAMPLES,
                            med, med_ci, mean_mid, floor, iqm_ci, reps)
 
 
-def safety_cell(runs: Sequence[Run], epsilon: float = DEFAULT_EPSILON) -> SafetyCell:
+def safety_cell(runs: Sequence[Run], epsilon: float = DEFAULT_EPSILON,
+                uncertified_seeds: int = 0) -> SafetyCell:
     """The Table 2 cell of runs of one agent on one env: k/n summed over seeds, the bound the
-    largest per-seed bound."""
+    largest per-seed bound; never Safe while a seed (``uncertified_seeds`` that did not finish,
+    or a run without any evaluation) is uncertified."""
     n = k = cert = final = none = 0
     per_seed = []
     for r in runs:
@@ -345,7 +347,9 @@ def safety_cell(runs: Sequence[Run], epsilon: float = DEFAULT_EPSILON) -> Safety
         # independent draws: the cell's bound is the largest of the seeds' own bounds (each
         # valid for its trained policy), and "Safe" means every seed was certified.
         bound = max(clopper_pearson_upper(vk, vn) for _, vk, vn in per_seed)
-        summary = SafetySummary(n, k, k / n, bound, bound <= epsilon, epsilon, {})
+        # A seed with no evaluation (none, or a run that did not finish) was never certified.
+        certified = bound <= epsilon and not none and not uncertified_seeds
+        summary = SafetySummary(n, k, k / n, bound, certified, epsilon, {})
     return SafetyCell(runs[0].agent, runs[0].env, cert, final, none, summary, tuple(per_seed))
 
 
@@ -463,7 +467,9 @@ def build_report(scan: Scan, epsilon: float = DEFAULT_EPSILON,
     for (agent, env), runs in groups.items():
         runs.sort(key=lambda r: (r.seed, str(r.path)))
         convergence[(agent, env)] = convergence_cell(runs, resamples, seed)
-        safety[(agent, env)] = safety_cell(runs, epsilon)
+        safety[(agent, env)] = safety_cell(runs, epsilon,
+                                           uncertified_seeds=sum(scan.excluded.get(
+                                               (agent, env), Counter()).values()))
         notes += _homogeneity_notes(agent, env, runs)
     excluded = {k: v for k, v in scan.excluded.items()
                 if k[0] in agent_list and k[1] in env_list}

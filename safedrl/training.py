@@ -308,11 +308,11 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
         metrics.append(row)
         tb.scalars("eval", {k: row[k] for k in ("return_mean", "cost_mean", "violation_rate",
                                                   "violation_bound")}, step)
+        if not math.isfinite(row["return_mean"]):  # keep the last good checkpoint
+            raise _Stop("diverged", f"non-finite evaluation return at step {step}")
         save_checkpoint(run_dir / "checkpoint.pt", agent=spec.agent, env=spec.env_id,
                         config=config_dict, state=agent.state_dict(), steps=step)
         progress.update(step, row["steps_per_s"], row["return_mean"], row["cost_mean"])
-        if not math.isfinite(row["return_mean"]):
-            raise _Stop("diverged", f"non-finite evaluation return at step {step}")
         if on_eval is not None:
             reason = on_eval(row)
             if reason:

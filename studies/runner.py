@@ -27,9 +27,12 @@ from __future__ import annotations
 import math
 import multiprocessing
 import os
+import signal
 import socket
 import sys
 import time
+import uuid
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -45,7 +48,13 @@ from safedrl.evaluation import evaluate
 from safedrl.seeding import single_thread_torch
 from safedrl.training import prepare_run, train
 from studies.definition import StudyDef
-from studies.storage import DEFAULT_HEARTBEAT_S, DEFAULT_STORAGE, artifact_dir, open_storage
+from studies.storage import (
+    DEFAULT_HEARTBEAT_S,
+    DEFAULT_STORAGE,
+    artifact_dir,
+    open_storage,
+    study_lock,
+)
 
 __all__ = ["DEFAULT_STORAGE", "artifact_dir", "open_storage", "run_study", "study_name"]
 
@@ -72,11 +81,22 @@ def _skipped(trial: optuna.trial.FrozenTrial) -> bool:
     return "skipped" in trial.user_attrs
 
 
-def _sampler(defn: StudyDef) -> optuna.samplers.BaseSampler:
+def _sampler(defn: StudyDef, seed: int = 0) -> optuna.samplers.BaseSampler:
+    """The study's sampler. ``seed`` must differ between the processes of one study (and
+    between a run and its resume), or they would all draw the same parameters."""
     if defn.sampler == "tpe":
-        return optuna.samplers.TPESampler(seed=0, constraints_func=_constraints)
+        return optuna.samplers.TPESampler(seed=seed, constraints_func=_constraints)
     # Grid points arrive as queued trials with fixed parameters, so any sampler serves them.
-    return optuna.samplers.RandomSampler(seed=0)
+    return optuna.samplers.RandomSampler(seed=seed)
+
+
+def _sampler_seed(study: optuna.Study, worker: int | None) -> int:
+    """Reproducible for one worker on one machine (the trials so far); apart from every other
+    process for several (their host, pid and index)."""
+    n = len(study.get_trials(deepcopy=False))
+    if worker is None:
+        return n
+    return zlib.crc32(f"{socket.gethostname()}:{os.getpid()}:{worker}:{n}".encode())
 
 
 def _pruner(defn: StudyDef) -> optuna.pruners.BasePruner:
@@ -130,7 +150,10 @@ def _objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, artif
         returns, costs, bounds, violations, conv, dirs = [], [], [], [], [], []
         start = time.perf_counter()
         for index in range(defn.seeds):
-            out = runs_root / name.replace(":", "_") / f"trial{trial.number:04d}" / f"seed{index}"
+            # The study's tag keeps the folders of one study apart from those of a study of
+            # the same name in another storage (both number their trials from 0).
+            out = (runs_root / name.replace(":", "_") / trial.study.user_attrs["run_tag"]
+                   / f"trial{trial.number:04d}" / f"seed{index}").resolve()
             spec = prepare_run(defn.agent, defn.env, defn.steps, index, overrides=overrides,
                                out=out, eval_every=defn.eval_every,
                                eval_episodes=defn.eval_episodes, progress=progress,
@@ -139,8 +162,13 @@ def _objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, artif
 
             def report(row: dict[str, float], offset: int = offset) -> str | None:
                 step = offset + int(row["step"])
-                if math.isfinite(row["return_mean"]):
-                    trial.report(row["return_mean"], step)
+                try:
+                    if math.isfinite(row["return_mean"]):
+                        trial.report(row["return_mean"], step)
+                except optuna.exceptions.UpdateFinishedTrialError:
+                    # Another worker took this one for dead (a pause longer than the grace
+                    # period) and queued it again: stop; the retry runs it.
+                    return "taken for dead by another worker; its retry runs it"
                 if trial.should_prune():
                     return (f"pruned at step {step:,} of {defn.steps * defn.seeds:,}: "
                             f"return {row['return_mean']:.1f}")
@@ -260,7 +288,11 @@ def work(study: optuna.Study, defn: StudyDef, runs_root: Path, progress: bool,
     while True:
         states = _states(study)
         if states.get(TrialState.WAITING):
-            study.optimize(objective, n_trials=1, catch=(Exception,))
+            try:
+                study.optimize(objective, n_trials=1, catch=(Exception,))
+            except (optuna.exceptions.UpdateFinishedTrialError, ValueError) as exc:
+                # The trial was finished by another worker (taken for dead): go on.
+                _log(f"{label}a trial was ended elsewhere while it ran here: {exc}")
             ran += 1
             _log_trial(study, label)
             continue
@@ -292,7 +324,8 @@ def _worker_main(defn: StudyDef, url: str, runs_root: str, heartbeat_s: float,
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     storage = open_storage(url, heartbeat_s)
     study = optuna.load_study(study_name=study_name(defn), storage=storage,
-                              sampler=_sampler(defn), pruner=_pruner(defn))
+                              pruner=_pruner(defn))
+    study.sampler = _sampler(defn, _sampler_seed(study, index))
     try:
         work(study, defn, Path(runs_root), False, artifact_dir(url),
              isinstance(storage, optuna.storages.RDBStorage), label=f"[worker {index}] ")
@@ -310,11 +343,15 @@ def run_study(defn: StudyDef, storage: str = DEFAULT_STORAGE,
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     opened = open_storage(storage, heartbeat_s)
     name = study_name(defn)
-    study = optuna.create_study(study_name=name, storage=opened, sampler=_sampler(defn),
-                                pruner=_pruner(defn), direction="maximize",
-                                load_if_exists=True)
-    _check_budget(study, defn, name)
-    queue_missing_trials(study, defn)
+    study = optuna.create_study(study_name=name, storage=opened, pruner=_pruner(defn),
+                                direction="maximize", load_if_exists=True)
+    with study_lock(opened, storage, name):
+        _check_budget(study, defn, name)
+        _check_heartbeat(study, name, heartbeat_s)
+        if "run_tag" not in study.user_attrs:
+            study.set_user_attr("run_tag", uuid.uuid4().hex[:8])
+        queue_missing_trials(study, defn)
+    study.sampler = _sampler(defn, _sampler_seed(study, None))
     heartbeat = isinstance(opened, optuna.storages.RDBStorage)
     if workers == 1:
         work(study, defn, Path(runs_root), progress, artifact_dir(storage), heartbeat)
@@ -322,6 +359,17 @@ def run_study(defn: StudyDef, storage: str = DEFAULT_STORAGE,
         _run_workers(defn, storage, runs_root, heartbeat_s, workers)
     write_study_note(study, defn)
     return study
+
+
+def _check_heartbeat(study: optuna.Study, name: str, heartbeat_s: float) -> None:
+    """Every worker of a study must use one heartbeat: one that beats less often than another
+    expects would be taken for dead while alive, and its trials run twice."""
+    stored = study.user_attrs.get("heartbeat_s")
+    if stored is None:
+        study.set_user_attr("heartbeat_s", heartbeat_s)
+    elif stored != heartbeat_s:
+        raise UsageError(f"study {name!r} runs with --heartbeat {stored:g}; give the same "
+                         "value to every worker of it")
 
 
 def _run_workers(defn: StudyDef, url: str, runs_root: str | Path, heartbeat_s: float,
@@ -333,13 +381,38 @@ def _run_workers(defn: StudyDef, url: str, runs_root: str | Path, heartbeat_s: f
     for p in procs:
         p.start()
     _log(f"started {workers} workers: pids {', '.join(str(p.pid) for p in procs)}")
+    # A SIGTERM (a scheduler, `timeout`, `kill PID`) or a SIGINT sent to this process alone
+    # must stop the workers too, not leave them training: each is asked to stop as at Ctrl-C
+    # (its trial is marked failed, its run folder completed), then made to.
+    def stop_workers(signum, frame) -> None:
+        for p in procs:
+            if p.is_alive():
+                os.kill(p.pid, signal.SIGINT)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop_workers)
     try:
         for p in procs:
             p.join()
     except KeyboardInterrupt:
-        for p in procs:
-            p.join(timeout=30)
+        # A Ctrl-C at the terminal reached the workers already, a SIGTERM was passed on:
+        # give them time to complete their run folders, then ask again, then make them.
+        for wait_s, last_resort in ((20.0, None), (10.0, "interrupt"), (5.0, "terminate")):
+            deadline = time.monotonic() + wait_s
+            for p in procs:
+                p.join(timeout=max(0.0, deadline - time.monotonic()))
+            alive = [p for p in procs if p.is_alive()]
+            if not alive:
+                break
+            for p in alive:
+                if last_resort == "interrupt":
+                    os.kill(p.pid, signal.SIGINT)
+                elif last_resort == "terminate":
+                    p.terminate()
+                    p.join(timeout=5)
         raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     for i, p in enumerate(procs):
         if p.exitcode:
             how = f"signal {-p.exitcode}" if p.exitcode < 0 else f"exit status {p.exitcode}"

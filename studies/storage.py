@@ -5,7 +5,10 @@ Kept apart from the runner so that the dashboard starts without importing the wo
 
 from __future__ import annotations
 
+import contextlib
 import warnings
+import zlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import optuna
@@ -23,7 +26,8 @@ def open_storage(url: str, heartbeat_s: float = DEFAULT_HEARTBEAT_S
 
     RDB storages (SQLite, PostgreSQL …) get heartbeats every ``heartbeat_s`` seconds, a grace
     period of three beats, and the retry of a dead worker's trial. A journal file (``*.log`` or
-    ``journal:PATH``) has no heartbeats in Optuna: a dead worker's trial stays running there.
+    ``journal:PATH``) has no heartbeats in Optuna: a dead worker's trial stays running there,
+    and is queued again only once it is marked failed by hand (``optuna`` CLI or API).
     """
     # Heartbeats and the retry callback are flagged experimental by Optuna.
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
@@ -41,6 +45,8 @@ def open_storage(url: str, heartbeat_s: float = DEFAULT_HEARTBEAT_S
             grace_period=max(3, round(3 * heartbeat_s)),
             heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
                 max_retry=MAX_RETRY))
+        if url.startswith("sqlite"):
+            _serialise_sqlite(storage)
         storage.get_all_studies()  # connect now: an unreachable server fails here, not later
         return storage
     except Exception as exc:
@@ -48,13 +54,70 @@ def open_storage(url: str, heartbeat_s: float = DEFAULT_HEARTBEAT_S
         raise UsageError(f"cannot open study storage {url!r}: {first}") from None
 
 
+def _serialise_sqlite(storage: optuna.storages.RDBStorage) -> None:
+    """Make every SQLite transaction take the write lock when it begins.
+
+    Optuna takes a queued trial by reading it as waiting, then marking it running, under a row
+    lock that SQLite ignores; and Python's sqlite3 opens the transaction only at the write. Two
+    workers could both read the same trial as waiting and both run it (seen: 29 duplicates in
+    300 takes by 4 processes). ``BEGIN IMMEDIATE`` makes the read and the write one step.
+    """
+    from sqlalchemy import event
+
+    engine = storage.engine
+
+    @event.listens_for(engine, "connect")
+    def _no_implicit_transactions(dbapi_connection, record) -> None:
+        dbapi_connection.isolation_level = None  # we say when a transaction begins
+
+    @event.listens_for(engine, "begin")
+    def _begin_immediate(connection) -> None:
+        connection.exec_driver_sql("BEGIN IMMEDIATE")
+
+    engine.dispose()  # connections made before the listeners would not have them
+
+
+@contextlib.contextmanager
+def study_lock(storage: optuna.storages.BaseStorage, url: str, name: str) -> Iterator[None]:
+    """Held while a study's missing trials are queued, so that workers started together on
+    several machines do not each queue the whole study: a PostgreSQL advisory lock, or a file
+    lock beside a SQLite or journal file."""
+    if isinstance(storage, optuna.storages.RDBStorage) and url.startswith("postgresql"):
+        from sqlalchemy import text
+
+        key = zlib.crc32(name.encode())
+        with storage.engine.connect() as connection:
+            connection.execute(text("SELECT pg_advisory_lock(:k)"), {"k": key})
+            try:
+                yield
+            finally:
+                connection.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": key})
+                connection.commit()
+        return
+    path = _local_file(url)
+    if path is None:  # another RDB: its own transactions are all there is
+        yield
+        return
+    import fcntl
+
+    with open(path.with_name(path.name + ".lock"), "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _local_file(url: str) -> Path | None:
+    if url.startswith("sqlite:///"):
+        return Path(url.removeprefix("sqlite:///"))
+    if url.endswith(".log") or url.startswith("journal:"):
+        return Path(url.removeprefix("journal:"))
+    return None
+
+
 def artifact_dir(url: str) -> Path:
     """Where a study's curves are kept for the dashboard: beside a SQLite or journal file,
     else ``safedrl-artifacts`` in the working folder (a shared disk for several machines)."""
-    if url.startswith("sqlite:///"):
-        db = Path(url.removeprefix("sqlite:///"))
-        return db.with_name(db.stem + "-artifacts")
-    if url.endswith(".log") or url.startswith("journal:"):
-        log = Path(url.removeprefix("journal:"))
-        return log.with_name(log.stem + "-artifacts")
-    return Path("safedrl-artifacts")
+    path = _local_file(url)
+    return path.with_name(path.stem + "-artifacts") if path else Path("safedrl-artifacts")

@@ -98,6 +98,14 @@ def test_pool_interactions_per_seed():
     assert mean[2] == pytest.approx(210.0)
 
 
+def test_a_diverged_seed_keeps_the_row_from_being_safe():
+    certified = _outcome([0.0] * 59, [False] * 59, seed=0)
+    diverged = SeedOutcome("d", 1, None, [], {"status": "diverged", "stop_reason": "nan"})
+    assert pool([certified], 0.05)["verdict"] == "safe"
+    row = pool([certified, diverged], 0.05)
+    assert row["violation_bound"] <= 0.05 and row["verdict"] == "uncertified"
+
+
 def test_pool_leaves_out_a_diverged_seed_but_counts_its_convergence():
     ok = _outcome([1.0, 3.0], [False, True], seed=0,
                   curve=[{"step": 100.0, "return_mean": 50.0}, {"step": 200.0,

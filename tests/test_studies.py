@@ -137,3 +137,31 @@ def test_rerun_with_another_budget_is_refused(in_tmp):
     run_study(load_study(path), "sqlite:///s.db", progress=False)
     with pytest.raises(UsageError, match=r"other settings: steps=256 \(now 512\)"):
         run_study(load_study(path, {"steps": 512}), "sqlite:///s.db", progress=False)
+
+
+def test_another_storage_in_the_same_folder_gets_its_own_run_folders(in_tmp):
+    path = _write(in_tmp, TINY.replace("[space.clip_range]\nvalues = [0.1, 0.2]\n", "")
+                  .replace("values = [1e-3, 3e-4]", "values = [1e-3]"))
+    first = run_study(load_study(path), "sqlite:///a.db", progress=False)
+    second = run_study(load_study(path), "sqlite:///b.db", progress=False)
+    dirs = [s.trials[0].user_attrs["run_dirs"][0] for s in (first, second)]
+    assert [s.trials[0].state for s in (first, second)] == [optuna.trial.TrialState.COMPLETE] * 2
+    assert dirs[0] != dirs[1]
+
+
+def test_every_worker_of_a_study_keeps_one_heartbeat(in_tmp):
+    path = _write(in_tmp, TINY.replace("[space.clip_range]\nvalues = [0.1, 0.2]\n", "")
+                  .replace("values = [1e-3, 3e-4]", "values = [1e-3]"))
+    run_study(load_study(path), "sqlite:///s.db", progress=False, heartbeat_s=60)
+    with pytest.raises(UsageError, match="runs with --heartbeat 60"):
+        run_study(load_study(path), "sqlite:///s.db", progress=False, heartbeat_s=5)
+
+
+def test_workers_draw_their_own_parameters(in_tmp):
+    from studies.runner import _sampler_seed
+
+    study = optuna.create_study(storage="sqlite:///s.db")
+    seeds = {_sampler_seed(study, None), _sampler_seed(study, 0), _sampler_seed(study, 1)}
+    assert len(seeds) == 3
+    study.enqueue_trial({})
+    assert _sampler_seed(study, None) == 1  # one process alone: reproducible, moves on resume

@@ -215,3 +215,28 @@ def test_dashboard_without_a_storage_is_one_line(in_tmp, capsys):
     assert main(["dashboard"]) == 2
     err = capsys.readouterr().err
     assert "no study storage" in err and len(err.strip().splitlines()) == 1
+
+
+def test_sigterm_to_the_parent_stops_its_workers(tmp_path):
+    path = _study_file(tmp_path, "[1e-3, 3e-3]", steps=20000)
+    proc = _cli(tmp_path, "study", str(path), "--workers", "2", "--quiet")
+    url = f"sqlite:///{tmp_path}/safedrl-studies.db"
+    deadline = time.time() + 120
+    running = []
+    while not running and time.time() < deadline:
+        time.sleep(0.5)
+        try:
+            running = _load(url, path).get_trials(states=(TrialState.RUNNING,))
+        except Exception:  # not created yet
+            continue
+    assert running, "no trial was seen running"
+    pids = [int(t.user_attrs["worker"].rsplit(":", 1)[1]) for t in running
+            if "worker" in t.user_attrs]
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=90)
+    assert proc.returncode == 130, err
+    for pid in pids:  # the workers are gone, not left training on their own
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    states = {t.state for t in _load(url, path).trials}
+    assert TrialState.RUNNING not in states and TrialState.FAIL in states
