@@ -12,11 +12,14 @@ from safedrl.errors import UsageError
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
-    s = sub.add_parser("study", help="run (or resume) an Optuna study from studies/*.toml")
+    s = sub.add_parser("study", help="run (or resume) an Optuna study from studies/*.toml",
+                       description="Run a study, or resume it: the same command again runs "
+                       "only what is missing. Example: safedrl study tau-sweep --workers 2 "
+                       "--report")
     s.add_argument("name", help="a study name (see `safedrl list`) or a path to a TOML file")
-    s.add_argument("--agent")
-    s.add_argument("--env")
-    s.add_argument("--steps", type=count)
+    s.add_argument("--agent", help="replace the study file's agent")
+    s.add_argument("--env", help="replace the study file's env (an alias or gymnasium id)")
+    s.add_argument("--steps", type=count, help="training budget of each run (e.g. 200k)")
     s.add_argument("--seeds", type=count, help="training seeds per trial")
     s.add_argument("--trials", type=count, help="trials of a tpe or random study")
     s.add_argument("--storage", help="Optuna storage URL (default sqlite:///safedrl-studies.db "
@@ -27,12 +30,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--heartbeat", type=float, default=60.0, metavar="SECONDS",
                    help="a running trial's heartbeat; a worker silent for 3 beats is taken "
                    "for dead and its trial is run again (RDB storages; default 60)")
-    s.add_argument("--runs", default="runs/studies", help="folder for the trials' run folders")
+    s.add_argument("--runs", default="runs/studies",
+                   help="folder for the trials' run folders (default runs/studies)")
     s.add_argument("--report", nargs="?", const="", metavar="DIR",
                    help="then write the trials table and the figures (curves per swept value, "
                    "importances, parallel coordinates) to DIR (default runs/studies/<study>/"
                    "report)")
-    s.add_argument("--quiet", action="store_true")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_study)
 
     d = sub.add_parser("dashboard", help="optuna-dashboard on the study storage, with each "
@@ -41,7 +45,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    "sqlite:///safedrl-studies.db)")
     d.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1: this machine only)")
-    d.add_argument("--port", type=int, default=8080)
+    d.add_argument("--port", type=int, default=8080, help="default 8080")
     d.add_argument("--artifacts", help="folder of the trials' curves (default beside the "
                    "SQLite file, else ./safedrl-artifacts)")
     d.set_defaults(func=cmd_dashboard)
