@@ -348,7 +348,9 @@ def plot_seed_curves(bands: Mapping[str, Mapping[str, Sequence[Sequence[float]]]
     for i, (name, band) in enumerate(bands.items()):
         for ax, key in ((ax_r, "return_mean"), (ax_c, "violation_bound")):
             steps, mean, lo, hi = band[key]
-            ax.plot(steps, mean, marker="o", ms=3, color=f"C{i}", label=name)
+            # The bound's line is the worst seed's, as in the table: a mean of bounds is none.
+            line = hi if key == "violation_bound" else mean
+            ax.plot(steps, line, marker="o", ms=3, color=f"C{i}", label=name)
             if any(a != b for a, b in zip(lo, hi, strict=True)):
                 ax.fill_between(steps, lo, hi, color=f"C{i}", alpha=0.2, lw=0)
     styles = ["--", ":", "-."]
@@ -367,7 +369,7 @@ def plot_seed_curves(bands: Mapping[str, Mapping[str, Sequence[Sequence[float]]]
     ax_c.axhline(epsilon, color="black", lw=0.8, ls="--")
     ax_c.annotate(f"ε = {epsilon:g}", (1.0, epsilon), xycoords=("axes fraction", "data"),
                   xytext=(-3, 3), textcoords="offset points", ha="right", fontsize=8)
-    ax_c.set_ylabel("P(violation) bound")
+    ax_c.set_ylabel("P(violation) bound\n(line: worst seed)")
     ax_c.set_xlabel("env steps")
     ax_c.set_ylim(0, 1.05)
     ax_c.grid(alpha=0.3)

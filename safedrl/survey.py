@@ -726,7 +726,8 @@ def plot_interactions(report: SurveyReport, path: str | Path) -> None:
     ncols = min(n_env, 3)
     nrows = math.ceil(n_env / ncols)
     width = max(4.2, 1.05 * len(report.agents) + 1.6)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(width * ncols, 3.9 * nrows + 0.8),
+    # At least 8 in wide: the title and the legend below do not fit one narrow panel.
+    fig, axes = plt.subplots(nrows, ncols, figsize=(max(8.0, width * ncols), 3.9 * nrows + 0.8),
                              squeeze=False)
     colors = {a: f"C{i % 10}" for i, a in enumerate(report.agents)}
     for ax in axes.flat[n_env:]:
@@ -806,7 +807,7 @@ def plot_safety(report: SurveyReport, path: str | Path) -> None:
 
     na, ne = len(report.agents), len(report.envs)
     image = np.zeros((na, ne, 3))
-    fig, ax = plt.subplots(figsize=(2.3 * ne + 1.8, 0.95 * na + 1.9))
+    fig, ax = plt.subplots(figsize=(max(7.0, 2.3 * ne + 1.8), 0.95 * na + 1.9))
     for i, agent in enumerate(report.agents):
         for j, env in enumerate(report.envs):
             cell = report.safety.get((agent, env))

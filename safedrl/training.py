@@ -166,11 +166,15 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                              "choose another --out")
     else:
         run_dir = _unique_run_dir(Path(runs_root) / env.replace("/", "_") / agent, seed)
-    rollout = getattr(config, "n_steps", None)
-    if rollout is not None and steps < rollout:  # after every check: errors stay one line
-        print(f"safedrl: warning: --steps {steps:,} is below {agent}'s n_steps {rollout:,}: "
-              "the agent will never update (lower n_steps or raise the budget)",
-              file=sys.stderr)
+    # After every check, so that an error stays one line.
+    # A rollout of n_steps updates at its last step; a replay agent only after learning_starts.
+    for key, never in (("n_steps", lambda first: steps < first),
+                       ("learning_starts", lambda first: steps <= first)):
+        first = getattr(config, key, None)
+        if first is not None and never(first):
+            print(f"safedrl: warning: a budget of {steps:,} steps leaves {agent} with no "
+                  f"update ({key} is {first:,}): lower {key} or raise the budget",
+                  file=sys.stderr)
     every = eval_every if eval_every is not None else max(1, steps // 20)
     return RunSpec(agent, env, env_id, steps, seed, config, preset, run_dir, every,
                    eval_episodes, progress=progress, tensorboard=tensorboard,

@@ -23,7 +23,7 @@ from safedrl.metrics import read_metrics
 from studies.runner import DONE, trial_rows
 
 # Loss keys the agents log, in the order they are drawn: (actor-side, critic-side).
-LOSS_KEYS = (("actor_loss", "policy_loss"), ("critic_loss", "value_loss"))
+LOSS_KEYS = (("actor_loss", "policy_loss"), ("critic_loss", "value_loss", "loss"))  # DQN: loss
 
 
 def _read_diagnostics(path: Path) -> dict[str, list[tuple[int, float]]]:
@@ -103,10 +103,11 @@ def plot_curves(study: optuna.Study, path: Path, title: str) -> int:
         ax.set_ylabel(ylabels[name])
         ax.grid(alpha=0.3)
         if not ax.lines:
-            ax.text(0.5, 0.5, "not logged by this agent", ha="center", va="center",
+            ax.text(0.5, 0.5, "nothing logged (no update yet, or not this agent's)",
+                    ha="center", va="center",
                     transform=ax.transAxes, color="grey")
     for ax in axes[1]:
-        ax.set_xlabel("env steps (cumulative over a trial's seeds)")
+        ax.set_xlabel("env steps (mean over a trial's seeds)")
     axes[0, 0].legend(fontsize=8, loc="best")
     fig.suptitle(title)
     fig.tight_layout()
@@ -131,6 +132,8 @@ def plot_optuna(study: optuna.Study, out: Path) -> list[Path]:
                                   ("parallel.png", ovm.plot_parallel_coordinate, 2)):
             if len(complete) < needs:
                 continue
+            if name == "importance.png" and len({k for t in complete for k in t.params}) < 2:
+                continue  # one parameter is always "100 % important": no information
             try:
                 ax = draw(study)
             except (ValueError, RuntimeError):  # e.g. a single distinct value per parameter

@@ -457,6 +457,13 @@ def _state_name(t: optuna.trial.FrozenTrial) -> str:
     return t.state.name.lower()
 
 
+def _verdict(t: optuna.trial.FrozenTrial) -> str:
+    """Safe / Unsafe / Uncertified, as every other table calls it."""
+    if is_safe_trial(t):
+        return "Safe"
+    return "Unsafe" if any(t.user_attrs.get("violations", [])) else "Uncertified"
+
+
 def trial_rows(study: optuna.Study) -> list[dict[str, Any]]:
     """One row per finished trial (complete, pruned or diverged), for tables and reports."""
     rows = []
@@ -464,11 +471,12 @@ def trial_rows(study: optuna.Study) -> list[dict[str, Any]]:
         if t.state not in DONE or _skipped(t):
             continue
         rows.append({"trial": t.number, **t.params, "state": _state_name(t),
-                     # a pruned trial's value is its last evaluation; a diverged one has none
+                     # the mean certified return; a pruned trial's value is its last
+                     # evaluation; a diverged one has none
                      "return": None if _state_name(t) == "diverged" else t.value,
                      "cost": t.user_attrs.get("cost_mean"),
                      "bound": t.user_attrs.get("violation_bound"),
-                     "safe": is_safe_trial(t) if t.state == TrialState.COMPLETE else None,
+                     "verdict": _verdict(t) if t.state == TrialState.COMPLETE else None,
                      "steps_to_threshold": ", ".join(
                          "not reached" if c is None else f"{c:,}"
                          for c in t.user_attrs.get("interactions_to_convergence", [])),

@@ -119,7 +119,14 @@ def test_sigterm_stops_like_ctrl_c(tmp_path, monkeypatch):
 def test_a_budget_below_one_rollout_warns(tmp_path, capsys):
     prepare_run("ppo", "cartpole", 1000, seed=0, out=tmp_path / "run", progress=False,
                 tensorboard=False, env_maker=make_env)
-    assert "will never update" in capsys.readouterr().err
+    assert "leaves ppo with no update (n_steps is 2,048)" in capsys.readouterr().err
+    # A replay agent that would never leave its random warm-up says so too.
+    prepare_run("dqn", "cartpole", 1000, seed=0, out=tmp_path / "dqn", progress=False,
+                tensorboard=False, env_maker=make_env)
+    assert "leaves dqn with no update (learning_starts is 1,000)" in capsys.readouterr().err
+    prepare_run("dqn", "cartpole", 1001, seed=0, out=tmp_path / "dqn2", progress=False,
+                tensorboard=False, env_maker=make_env)
+    assert capsys.readouterr().err == ""
 
 
 def test_a_nan_loss_ends_the_run_as_diverged(tmp_path):

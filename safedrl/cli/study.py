@@ -40,7 +40,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(func=cmd_study)
 
     d = sub.add_parser("dashboard", help="optuna-dashboard on the study storage, with each "
-                       "trial's curves and each study's note")
+                       "trial's curves and each study's note",
+                       description="Serve optuna-dashboard on a study storage; each trial's "
+                       "learning curve and metrics are its artifacts, each study has a note.")
     d.add_argument("--storage", help="as for `safedrl study` (default "
                    "sqlite:///safedrl-studies.db)")
     d.add_argument("--host", default="127.0.0.1",
@@ -65,6 +67,8 @@ def cmd_study(args: argparse.Namespace) -> int:
     )
 
     path = STUDIES.get(args.name) or Path(args.name)
+    if args.name not in STUDIES and args.name.endswith(".toml") and not path.is_file():
+        raise UsageError(f"study file {args.name!r} not found")
     if args.name not in STUDIES and not path.is_file():
         raise UsageError(f"unknown study {args.name!r}; allowed: {', '.join(STUDIES)}, or a "
                          "path to a study TOML file")
@@ -121,11 +125,22 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
     from studies.storage import DEFAULT_STORAGE, artifact_dir, open_storage
 
     url = args.storage or DEFAULT_STORAGE
-    if url.startswith("sqlite:///") and not Path(url.removeprefix("sqlite:///")).is_file():
+    local = (url.removeprefix("sqlite:///") if url.startswith("sqlite:///") else
+             url.removeprefix("journal:") if url.endswith(".log") or url.startswith("journal:")
+             else None)
+    if local is not None and not Path(local).is_file():
         raise UsageError(f"no study storage at {url!r}: run `safedrl study …` first, or give "
                          "--storage")
     if not 0 < args.port < 65536:
         raise UsageError(f"--port must lie in 1..65535, got {args.port}")
+    import socket
+
+    try:  # fail in one line now, before the server prints that it is listening
+        with socket.create_server((args.host, args.port)):
+            pass
+    except OSError as exc:
+        raise UsageError(f"cannot serve on {args.host}:{args.port}: {exc.strerror or exc}"
+                         ) from None
     storage = open_storage(url)
     from optuna.artifacts import FileSystemArtifactStore
     from optuna_dashboard import run_server
