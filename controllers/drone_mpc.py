@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import math
 import time
-from array import array
 from typing import Any
 
 import casadi as ca
@@ -52,14 +51,12 @@ from scipy.linalg import solve_discrete_are
 
 from controllers.drone_model import NU, NX, discrete_dynamics, tilt_cosine
 from controllers.drone_pid import DronePIDController
-from controllers.mpc_solvers import Transcription, make_solver
+from controllers.mpc_solvers import TIMEOUT_STATUSES, SolveRecord, Transcription, make_solver
 
 STAGE = NX + NU
-# IPOPT's own deadline statuses; a solve over time_limit in any solver is a timeout as well.
-TIMEOUT_STATUSES = ("timeout", "Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded")
 
 
-class DroneMPCController:
+class DroneMPCController(SolveRecord):
     kind = "mpc"
     envs = ("safedrl/DroneHover-v0",)
 
@@ -115,13 +112,7 @@ class DroneMPCController:
         self._rollout = self.model.mapaccum(horizon)
         self.default = DronePIDController(env)
 
-        # Wall time is what a control loop waits for; thread CPU time, beside it, shows how
-        # much of that a busy machine added.
-        self.solve_ms = array("d")
-        self.solve_cpu_ms = array("d")
-        self.fallbacks = {"plan": 0, "default": 0}
-        self.failures = {"failed": 0, "timeout": 0}
-        self.last_failure: str | None = None
+        self._start_record()
         self.reset()
 
     # --- the NLP, built once ----------------------------------------------------------------
@@ -268,29 +259,3 @@ class DroneMPCController:
         self._lam_w[:] = 0.0
         self._lam_g[:] = 0.0
         return action.astype(np.float32)
-
-    def diagnostics(self) -> dict[str, Any]:
-        """Solve counts, fallbacks and solve-time percentiles since construction, for reports."""
-        ms = np.frombuffer(self.solve_ms, dtype=np.float64)
-        cpu = np.frombuffer(self.solve_cpu_ms, dtype=np.float64)
-
-        def pct(values: np.ndarray, q: float) -> float:
-            return float(np.percentile(values, q)) if len(values) else math.nan
-
-        return {
-            "mpc_solver": self.label,
-            "mpc_horizon": self.horizon,
-            "mpc_compiled": self.solver.compiled,
-            "mpc_solves": len(ms),
-            "mpc_failed_solves": self.failures["failed"],
-            "mpc_timeouts": self.failures["timeout"],
-            "mpc_fallbacks": self.fallbacks["plan"] + self.fallbacks["default"],
-            "mpc_fallbacks_to_plan": self.fallbacks["plan"],
-            "mpc_fallbacks_to_default": self.fallbacks["default"],
-            "mpc_last_failure": self.last_failure,
-            "solve_ms_p50": pct(ms, 50),
-            "solve_ms_p99": pct(ms, 99),
-            "solve_ms_max": pct(ms, 100),
-            "solve_cpu_ms_p50": pct(cpu, 50),
-            "solve_cpu_ms_p99": pct(cpu, 99),
-        }

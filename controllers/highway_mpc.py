@@ -69,7 +69,6 @@ from __future__ import annotations
 
 import math
 import time
-from array import array
 from typing import Any
 
 import casadi as ca
@@ -80,17 +79,16 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from controllers.highway_model import NU, NX, bicycle, lmap, mpc_dynamics, predict
 from controllers.highway_rule import HighwayRuleController
-from controllers.mpc_solvers import Transcription, make_solver
+from controllers.mpc_solvers import TIMEOUT_STATUSES, SolveRecord, Transcription, make_solver
 
 STAGE = NX + NU
 ROW_OPEN = 1e3  # the open side of a constraint row: finite (HPIPM), beyond any gap considered
-TIMEOUT_STATUSES = ("timeout", "Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded")
 AHEAD_RANGE, BEHIND_RANGE = 150.0, 60.0  # m of road searched for other cars
 LATERAL_BUFFER = 0.5  # m added to half widths for the physical overlap test
 PARALLEL = 1e-6  # |sin| of the angle under which a lane counts as parallel to the frame
 
 
-class HighwayMPCController:
+class HighwayMPCController(SolveRecord):
     kind = "mpc"
     envs = ("safedrl/HighwayContinuous-v0", "safedrl/MergeContinuous-v0")
 
@@ -153,14 +151,12 @@ class HighwayMPCController:
         self.times = self.dt * np.arange(horizon + 1)  # now, then the stages x_1 … x_N
         self.default = HighwayRuleController(env)
 
-        self.solve_ms = array("d")  # per decision: all its candidates' solves together
-        self.solve_cpu_ms = array("d")
-        self.fallbacks = {"plan": 0, "default": 0}
-        self.failures = {"failed": 0, "timeout": 0}  # decisions with no usable candidate
+        # Per decision: the time of all its candidates' solves together; a failure is a
+        # decision with no usable candidate.
+        self._start_record()
         self.candidate_solves = 0
         self.candidate_failures = 0
         self.lane_changes = 0
-        self.last_failure: str | None = None
         self.reset()
 
     # --- the NLP, built once ----------------------------------------------------------------
@@ -486,31 +482,8 @@ class HighwayMPCController:
         return np.clip(np.asarray(self.default.act(obs), dtype=float), -1.0, 1.0)
 
     def diagnostics(self) -> dict[str, Any]:
-        """Solve counts, fallbacks and solve-time percentiles since construction, for reports.
-        A decision's solve time is that of all its candidates' solves together."""
-        ms = np.frombuffer(self.solve_ms, dtype=np.float64)
-        cpu = np.frombuffer(self.solve_cpu_ms, dtype=np.float64)
-
-        def pct(values: np.ndarray, q: float) -> float:
-            return float(np.percentile(values, q)) if len(values) else math.nan
-
-        return {
-            "mpc_solver": self.label,
-            "mpc_horizon": self.horizon,
-            "mpc_compiled": self.solver.compiled,
-            "mpc_solves": len(ms),
-            "mpc_failed_solves": self.failures["failed"],
-            "mpc_timeouts": self.failures["timeout"],
-            "mpc_fallbacks": self.fallbacks["plan"] + self.fallbacks["default"],
-            "mpc_fallbacks_to_plan": self.fallbacks["plan"],
-            "mpc_fallbacks_to_default": self.fallbacks["default"],
-            "mpc_last_failure": self.last_failure,
-            "mpc_candidate_solves": self.candidate_solves,
-            "mpc_candidate_failures": self.candidate_failures,
-            "mpc_lane_changes": self.lane_changes,
-            "solve_ms_p50": pct(ms, 50),
-            "solve_ms_p99": pct(ms, 99),
-            "solve_ms_max": pct(ms, 100),
-            "solve_cpu_ms_p50": pct(cpu, 50),
-            "solve_cpu_ms_p99": pct(cpu, 99),
-        }
+        """The shared record (a decision's solve time is that of all its candidates' solves
+        together), with the candidates' solves, their failures and the lane changes."""
+        return {**super().diagnostics(), "mpc_candidate_solves": self.candidate_solves,
+                "mpc_candidate_failures": self.candidate_failures,
+                "mpc_lane_changes": self.lane_changes}

@@ -30,6 +30,7 @@ import contextlib
 import math
 import shutil
 import tempfile
+from array import array
 from dataclasses import dataclass
 from typing import Any
 
@@ -211,3 +212,53 @@ def make_solver(problem: Transcription, solver: str, qp_solver: str = "hpipm",
     if solver == "rti":
         return RTISolver(problem, qp_solver, compiler)
     return NLPSolver(problem, solver, qp_solver, max_iter, time_limit, compiler)
+
+
+# IPOPT's own deadline statuses; a solve over a controller's time limit is a timeout as well.
+TIMEOUT_STATUSES = ("timeout", "Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded")
+
+
+class SolveRecord:
+    """What every MPC controller keeps of its decisions, and reports with :meth:`diagnostics`:
+    each decision's wall time (what a control loop waits for) and thread CPU time beside it
+    (how much of that a busy machine added), failures and fallbacks by kind, the last failure.
+
+    A controller sets ``label``, ``horizon`` and ``solver`` and calls :meth:`_start_record`.
+    """
+
+    label: str
+    horizon: int
+    solver: Any
+
+    def _start_record(self) -> None:
+        self.solve_ms = array("d")
+        self.solve_cpu_ms = array("d")
+        self.fallbacks = {"plan": 0, "default": 0}
+        self.failures = {"failed": 0, "timeout": 0}
+        self.last_failure: str | None = None
+
+    def diagnostics(self) -> dict[str, Any]:
+        """Solve counts, fallbacks and solve-time percentiles since construction, for reports."""
+        ms = np.frombuffer(self.solve_ms, dtype=np.float64)
+        cpu = np.frombuffer(self.solve_cpu_ms, dtype=np.float64)
+
+        def pct(values: np.ndarray, q: float) -> float:
+            return float(np.percentile(values, q)) if len(values) else math.nan
+
+        return {
+            "mpc_solver": self.label,
+            "mpc_horizon": self.horizon,
+            "mpc_compiled": self.solver.compiled,
+            "mpc_solves": len(ms),
+            "mpc_failed_solves": self.failures["failed"],
+            "mpc_timeouts": self.failures["timeout"],
+            "mpc_fallbacks": self.fallbacks["plan"] + self.fallbacks["default"],
+            "mpc_fallbacks_to_plan": self.fallbacks["plan"],
+            "mpc_fallbacks_to_default": self.fallbacks["default"],
+            "mpc_last_failure": self.last_failure,
+            "solve_ms_p50": pct(ms, 50),
+            "solve_ms_p99": pct(ms, 99),
+            "solve_ms_max": pct(ms, 100),
+            "solve_cpu_ms_p50": pct(cpu, 50),
+            "solve_cpu_ms_p99": pct(cpu, 99),
+        }
