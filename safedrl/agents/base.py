@@ -39,9 +39,16 @@ class Agent(ABC):
         self.seed = seed
         self.rng = np.random.default_rng(seed)
 
+    # The action spaces the agent acts in; an agent with narrower needs (DQN, TD3) checks
+    # them first in its own unsupported, with its own advice.
+    action_spaces: tuple[type[gym.Space], ...] = (gym.spaces.Discrete, gym.spaces.Box)
+
     @classmethod
     def unsupported(cls, observation_space: gym.Space, action_space: gym.Space) -> str | None:
         """Why this agent cannot run on these spaces, or None when it can."""
+        if not isinstance(action_space, cls.action_spaces):
+            names = " or ".join(t.__name__ for t in cls.action_spaces)
+            return f"{cls.name} needs a {names} action space, got {action_space}"
         if not isinstance(observation_space, gym.spaces.Box) or len(observation_space.shape) != 1:
             return f"{cls.name} needs a flat Box observation space, got {observation_space}"
         return None

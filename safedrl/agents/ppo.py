@@ -142,12 +142,6 @@ class PPO(Agent):
     name = "ppo"
     Config = PPOConfig
 
-    @classmethod
-    def unsupported(cls, observation_space: gym.Space, action_space: gym.Space) -> str | None:
-        if not isinstance(action_space, (gym.spaces.Discrete, gym.spaces.Box)):
-            return f"{cls.name} needs a Discrete or Box action space, got {action_space}"
-        return super().unsupported(observation_space, action_space)
-
     def __init__(self, observation_space: gym.Space, action_space: gym.Space,
                  config: PPOConfig | None = None, seed: int = 0):
         super().__init__(observation_space, action_space, config or self.Config(), seed)
