@@ -243,31 +243,33 @@ def _check_budget(study: optuna.Study, defn: StudyDef, name: str) -> None:
         study.set_user_attr("definition", str(defn.path))
 
 
+def _needed(study: optuna.Study, defn: StudyDef, counted: tuple[TrialState, ...]
+            ) -> list[dict[str, Any]]:
+    """The trials the study still needs, when a trial in a ``counted`` state counts as had:
+    the grid points without one, or as many empty trials (the sampler fills them) as a TPE or
+    random study lacks."""
+    trials = [t for t in study.get_trials(deepcopy=False)
+              if t.state in counted and not _skipped(t)]
+    if defn.sampler == "grid":
+        had = [_queued_params(t) for t in trials]
+        return [p for p in _grid_points(defn) if p not in had]
+    return [{} for _ in range(defn.n_trials - len(trials))]
+
+
 def queue_missing_trials(study: optuna.Study, defn: StudyDef) -> int:
     """Queue what the study still needs (see the module docstring); returns how many."""
     from optuna.storages import fail_stale_trials
 
     fail_stale_trials(study)  # a dead worker's trial is failed and queued again first
-    trials = [t for t in study.get_trials(deepcopy=False) if not _skipped(t)]
-    if defn.sampler == "grid":
-        taken = [_queued_params(t) for t in trials if t.state in DONE or t.state in LIVE]
-        missing = [p for p in _grid_points(defn) if p not in taken]
-        for point in missing:
-            study.enqueue_trial(point, user_attrs={"queued": True})
-        return len(missing)
-    n = defn.n_trials - sum(t.state in DONE or t.state in LIVE for t in trials)
-    for _ in range(max(0, n)):
-        study.enqueue_trial({}, user_attrs={"queued": True})
-    return max(0, n)
+    missing = _needed(study, defn, DONE + LIVE)
+    for params in missing:
+        study.enqueue_trial(params, user_attrs={"queued": True})
+    return len(missing)
 
 
 def unfinished(study: optuna.Study, defn: StudyDef) -> int:
     """Trials the study still needs: grid points, or TPE/random trials, not yet finished."""
-    trials = [t for t in study.get_trials(deepcopy=False) if not _skipped(t)]
-    if defn.sampler == "grid":
-        done = [t.params for t in trials if t.state in DONE]
-        return sum(p not in done for p in _grid_points(defn))
-    return max(0, defn.n_trials - sum(t.state in DONE for t in trials))
+    return len(_needed(study, defn, DONE))
 
 
 def _states(study: optuna.Study) -> dict[TrialState, int]:

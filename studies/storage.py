@@ -94,7 +94,7 @@ def study_lock(storage: optuna.storages.BaseStorage, url: str, name: str) -> Ite
                 connection.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": key})
                 connection.commit()
         return
-    path = _local_file(url)
+    path = local_file(url)
     if path is None:  # another RDB: its own transactions are all there is
         yield
         return
@@ -108,7 +108,8 @@ def study_lock(storage: optuna.storages.BaseStorage, url: str, name: str) -> Ite
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-def _local_file(url: str) -> Path | None:
+def local_file(url: str) -> Path | None:
+    """The file behind a SQLite or journal URL; None for a server."""
     if url.startswith("sqlite:///"):
         return Path(url.removeprefix("sqlite:///"))
     if url.endswith(".log") or url.startswith("journal:"):
@@ -119,5 +120,5 @@ def _local_file(url: str) -> Path | None:
 def artifact_dir(url: str) -> Path:
     """Where a study's curves are kept for the dashboard: beside a SQLite or journal file,
     else ``safedrl-artifacts`` in the working folder (a shared disk for several machines)."""
-    path = _local_file(url)
+    path = local_file(url)
     return path.with_name(path.stem + "-artifacts") if path else Path("safedrl-artifacts")

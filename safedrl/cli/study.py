@@ -122,13 +122,11 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_dashboard(args: argparse.Namespace) -> int:
-    from studies.storage import DEFAULT_STORAGE, artifact_dir, open_storage
+    from studies.storage import DEFAULT_STORAGE, artifact_dir, local_file, open_storage
 
     url = args.storage or DEFAULT_STORAGE
-    local = (url.removeprefix("sqlite:///") if url.startswith("sqlite:///") else
-             url.removeprefix("journal:") if url.endswith(".log") or url.startswith("journal:")
-             else None)
-    if local is not None and not Path(local).is_file():
+    local = local_file(url)
+    if local is not None and not local.is_file():
         raise UsageError(f"no study storage at {url!r}: run `safedrl study …` first, or give "
                          "--storage")
     if not 0 < args.port < 65536:
