@@ -79,27 +79,12 @@ def print_table(summaries: Sequence[Mapping[str, Any]], title: str = "") -> None
     terminal().print(table)
 
 
-def markdown_table(summaries: Sequence[Mapping[str, Any]]) -> str:
-    header, rows = table_rows(summaries)
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A markdown table; a "|" inside a cell is escaped so it cannot split the cell."""
+    esc = [[c.replace("|", "\\|") for c in row] for row in [header, *rows]]
+    lines = ["| " + " | ".join(esc[0]) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in esc[1:]]
     return "\n".join(lines) + "\n"
-
-
-CSV_FIELDS = ["decider", "env", "episodes", "seed", "return_mean", "return_ci95", "return_std",
-              "length_mean", "cost_mean", "violations", "violation_rate", "violation_bound",
-              "epsilon", "safe", "decision_ms_p50", "decision_ms_p99", "train_steps"]
-
-
-def write_csv(summaries: Sequence[Mapping[str, Any]], path: str | Path) -> None:
-    conv = _convergence_columns(summaries)
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(CSV_FIELDS + [f"steps_to_{k}" for k in conv])
-        for s in summaries:
-            inter = s.get("interactions") or {}
-            w.writerow([s.get(f, "") for f in CSV_FIELDS]
-                       + ["" if inter.get(k) is None else inter[k] for k in conv])
 
 
 # --- the comparison of several deciders (``safedrl compare``): rows from comparison.pool ---
@@ -211,10 +196,7 @@ def _fit_widths(header: list[str], rows: list[list[str]], budget: int) -> list[i
 
 
 def comparison_markdown(summaries: Sequence[Mapping[str, Any]]) -> str:
-    header, rows = comparison_rows(summaries)
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines) + "\n"
+    return markdown_table(*comparison_rows(summaries))
 
 
 COMPARISON_CSV_FIELDS = [

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from safedrl.errors import UsageError
+from safedrl.reports import markdown_table
 from safedrl.safety import (
     DEFAULT_EPSILON,
     SafetySummary,
@@ -544,13 +545,6 @@ def _env_header(report: SurveyReport, env: str) -> str:
     return f"{env} (return ≥ {max(thresholds):g})" if thresholds else env
 
 
-def _md_table(header: list[str], rows: list[list[str]]) -> str:
-    esc = [[c.replace("|", "\\|") for c in row] for row in [header, *rows]]
-    lines = ["| " + " | ".join(esc[0]) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in esc[1:]]
-    return "\n".join(lines) + "\n"
-
-
 def table1_markdown(report: SurveyReport) -> str:
     header = ["agent", *(_env_header(report, e) for e in report.envs)]
     if report.has_average:
@@ -584,7 +578,7 @@ def table1_markdown(report: SurveyReport) -> str:
     if report.has_average:
         legend.append("Average: the mean of the row's medians, only where every cell has one; "
                       "its CI averages the cells' bootstrap replicates.")
-    return ("## Table 1. Interactions to convergence\n\n" + _md_table(header, rows) + "\n"
+    return ("## Table 1. Interactions to convergence\n\n" + markdown_table(header, rows) + "\n"
             + "".join(f"- {line}\n" for line in legend))
 
 
@@ -607,7 +601,7 @@ def table2_markdown(report: SurveyReport) -> str:
         "final_eval — each seed's last training evaluation, a few episodes on the same "
         "evaluation seeds for every training seed.",
     ]
-    return ("## Table 2. Safety assurance\n\n" + _md_table(header, rows) + "\n"
+    return ("## Table 2. Safety assurance\n\n" + markdown_table(header, rows) + "\n"
             + "".join(f"- {line}\n" for line in legend))
 
 

@@ -20,6 +20,7 @@ import optuna
 from optuna.trial import TrialState
 
 from safedrl.metrics import read_metrics
+from safedrl.reports import markdown_table
 from studies.runner import DONE, trial_rows
 
 # Loss keys the agents log, in the order they are drawn: (actor-side, critic-side).
@@ -156,10 +157,8 @@ def write_trials_table(study: optuna.Study, out: Path) -> list[dict[str, Any]]:
         w = csv.DictWriter(fh, fieldnames=columns)
         w.writeheader()
         w.writerows(rows)
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    for r in rows:
-        lines.append("| " + " | ".join(_cell(r.get(c)) for c in columns) + " |")
-    (out / "trials.md").write_text(f"# {study.study_name}\n\n" + "\n".join(lines) + "\n")
+    cells = [[_cell(r.get(c)) for c in columns] for r in rows]
+    (out / "trials.md").write_text(f"# {study.study_name}\n\n" + markdown_table(columns, cells))
     return rows
 
 
