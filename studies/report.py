@@ -19,6 +19,7 @@ import numpy as np
 import optuna
 from optuna.trial import TrialState
 
+from safedrl.comparison import seed_band
 from safedrl.metrics import read_metrics
 from safedrl.reports import markdown_table
 from studies.runner import DONE, trial_rows
@@ -37,30 +38,24 @@ def _read_diagnostics(path: Path) -> dict[str, list[tuple[int, float]]]:
     return series
 
 
-def _mean_curve(curves: list[dict[int, float]]) -> tuple[list[int], list[float]]:
-    """The mean over seeds at each step every seed reached (a pruned seed ends early)."""
-    if not curves:
-        return [], []
-    steps = sorted(set.intersection(*(set(c) for c in curves)))
-    return steps, [float(np.mean([c[s] for c in curves])) for s in steps]
-
-
-def trial_curves(trial: optuna.trial.FrozenTrial) -> dict[str, tuple[list[int], list[float]]]:
-    """Mean-over-seeds curves of one trial: return, cost, and its actor and critic losses."""
-    per_seed: dict[str, list[dict[int, float]]] = defaultdict(list)
+def trial_curves(trial: optuna.trial.FrozenTrial) -> dict[str, tuple[list[float], list[float]]]:
+    """Mean-over-seeds curves of one trial: return, cost, and its actor and critic losses, at
+    the steps every seed reached (a pruned seed ends early)."""
+    per_seed: dict[str, list[list[dict[str, float]]]] = defaultdict(list)
     for run in trial.user_attrs.get("run_dirs", []):
         run_dir = Path(run)
         if (run_dir / "metrics.csv").is_file():
             rows = read_metrics(run_dir / "metrics.csv")
-            per_seed["return"].append({int(r["step"]): r["return_mean"] for r in rows})
-            per_seed["cost"].append({int(r["step"]): r["cost_mean"] for r in rows})
+            per_seed["return"].append([{"step": r["step"], "value": r["return_mean"]}
+                                       for r in rows])
+            per_seed["cost"].append([{"step": r["step"], "value": r["cost_mean"]} for r in rows])
         diag = _read_diagnostics(run_dir / "diagnostics.csv")
         for panel, keys in zip(("actor loss", "critic loss"), LOSS_KEYS, strict=True):
             for key in keys:
                 if key in diag:
-                    per_seed[panel].append(dict(diag[key]))
+                    per_seed[panel].append([{"step": step, "value": v} for step, v in diag[key]])
                     break
-    return {name: _mean_curve(curves) for name, curves in per_seed.items()}
+    return {name: seed_band(curves, "value")[:2] for name, curves in per_seed.items()}
 
 
 def _label(trial: optuna.trial.FrozenTrial, swept: list[str]) -> str:
