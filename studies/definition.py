@@ -25,13 +25,14 @@ Everything is checked against the agent's config before anything runs.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from safedrl.agents import AGENTS
-from safedrl.config import apply_overrides, config_fields
+from safedrl.config import config_fields
 from safedrl.errors import UsageError
 from safedrl.training import build_config
 
@@ -88,8 +89,30 @@ def _fail(path: Path, message: str) -> UsageError:
     return UsageError(f"study file {str(path)!r}: {message}")
 
 
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _plain(value: Any) -> bool:
+    """What a config field can take from TOML: a scalar, or a list of them (a topology)."""
+    scalar = (str, int, float, bool)
+    return isinstance(value, scalar) or (isinstance(value, list)
+                                         and all(isinstance(v, scalar) for v in value))
+
+
+def _table(path: Path, data: dict[str, Any], name: str) -> dict[str, Any]:
+    table = data.get(name, {})
+    if not isinstance(table, dict):
+        raise _fail(path, f"{name} must be a table ([{name}]), got {table!r}")
+    return dict(table)
+
+
 def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> StudyDef:
-    """Parse and check a study file; ``overrides`` replace keys of its [study] table."""
+    """Parse and check a study file; ``overrides`` replace keys of its [study] table.
+
+    Every check is made here, before any storage is opened: a study that cannot run (a space
+    its sampler cannot draw from, a point with a bad config, an agent that does not fit the
+    env) is refused rather than recorded as trials that fail on every rerun."""
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -101,7 +124,7 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
     if unknown_tables:
         raise _fail(path, f"unknown table(s) {sorted(unknown_tables)}; allowed: study, fixed, "
                           "space")
-    study = dict(data.get("study", {}))
+    study = _table(path, data, "study")
     study.update({k: v for k, v in (overrides or {}).items() if v is not None})
     unknown = set(study) - STUDY_KEYS
     if unknown:
@@ -110,6 +133,9 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
     for key in ("agent", "env", "steps"):
         if key not in study:
             raise _fail(path, f"[study] needs {key!r}")
+    for key in ("agent", "env", "sampler", "pruner", "description"):
+        if key in study and not isinstance(study[key], str):
+            raise _fail(path, f"[study] {key} must be a string, got {study[key]!r}")
     agent = study["agent"]
     if agent not in AGENTS:
         raise UsageError(f"unknown agent {agent!r}; allowed: {', '.join(AGENTS)}")
@@ -120,6 +146,9 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
             or study.get("eval_episodes", 10) <= 0 or study.get("certify_episodes", 100) <= 0
             or study.get("eval_every", 1) <= 0):
         raise _fail(path, "steps, seeds and episode counts must be positive, trials >= 0")
+    epsilon = study.get("epsilon", 0.05)
+    if not (_number(epsilon) and 0.0 < epsilon < 1.0):
+        raise _fail(path, f"[study] epsilon must be a number in (0, 1), got {epsilon!r}")
     sampler = study.get("sampler", "grid")
     if sampler not in SAMPLERS:
         raise _fail(path, f"sampler {sampler!r} unknown; allowed: {', '.join(SAMPLERS)}")
@@ -128,36 +157,14 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
         raise _fail(path, f"pruner {pruner!r} unknown; allowed: {', '.join(PRUNERS)}")
 
     fields = config_fields(AGENTS[agent].Config)
-    fixed = dict(data.get("fixed", {}))
-    base = build_config(agent, fixed)  # unknown keys and bad values fail here
-    space = []
-    for name, spec in data.get("space", {}).items():
-        if name not in fields:
-            raise UsageError(f"study file {str(path)!r}: unknown parameter {name!r} in the "
-                             f"search space of {agent}; allowed: {', '.join(sorted(fields))}")
-        if not isinstance(spec, dict):
-            raise _fail(path, f"[space.{name}] must be a table with values or low/high")
-        if "values" in spec:
-            values = spec["values"]
-            if not isinstance(values, list) or not values:
-                raise _fail(path, f"[space.{name}] values must be a non-empty list")
-            # A topology given as a TOML array becomes "512,256,128": Optuna's categorical
-            # choices must be scalars (and strings read well in the dashboard).
-            values = [",".join(map(str, v)) if isinstance(v, list) else v for v in values]
-            for v in values:  # each value must be valid for the field
-                apply_overrides(base, {name: v}, f"{agent} config")
-            space.append(Param(name, values=tuple(values)))
-        elif "low" in spec and "high" in spec:
-            if sampler == "grid":
-                raise _fail(path, f"[space.{name}] is a range; the grid sampler needs values")
-            low, high = spec["low"], spec["high"]
-            if not low < high:
-                raise _fail(path, f"[space.{name}] needs low < high")
-            integer = fields[name] is int
-            space.append(Param(name, low=low, high=high, log=bool(spec.get("log", False)),
-                               integer=integer))
-        else:
-            raise _fail(path, f"[space.{name}] needs values = [...] or low and high")
+    fixed = _table(path, data, "fixed")
+    for name, value in fixed.items():
+        if not _plain(value):
+            raise _fail(path, f"[fixed] {name} must be a number, string, boolean or list, got "
+                              f"{value!r}")
+    build_config(agent, fixed)  # unknown keys and bad values fail here
+    space = [_param(path, agent, fields, sampler, name, spec)
+             for name, spec in _table(path, data, "space").items()]
     if not space:
         raise _fail(path, "the search space is empty; add a [space.<field>] table")
     if sampler != "grid" and not study.get("trials"):
@@ -165,10 +172,67 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
     if sampler == "grid" and study.get("trials"):
         raise _fail(path, "trials is for the tpe and random samplers; the grid runs one trial "
                           "per point")
-    return StudyDef(name=path.stem, path=path, agent=agent, env=study["env"],
+    defn = StudyDef(name=path.stem, path=path, agent=agent, env=study["env"],
                     steps=study["steps"], seeds=study.get("seeds", 1), sampler=sampler,
                     pruner=pruner, eval_every=study.get("eval_every"),
-                    trials=study.get("trials", 0), epsilon=float(study.get("epsilon", 0.05)),
+                    trials=study.get("trials", 0), epsilon=float(epsilon),
                     eval_episodes=study.get("eval_episodes", 10),
                     certify_episodes=study.get("certify_episodes", 100),
                     description=study.get("description", ""), fixed=fixed, space=tuple(space))
+    from studies.checks import check_runnable
+
+    check_runnable(defn)
+    return defn
+
+
+def _param(path: Path, agent: str, fields: dict[str, Any], sampler: str, name: str,
+           spec: Any) -> Param:
+    """One [space.NAME] table, checked so that Optuna can draw from it; whether each value
+    makes a good config is for ``check_runnable``."""
+    if name not in fields:
+        raise UsageError(f"study file {str(path)!r}: unknown parameter {name!r} in the "
+                         f"search space of {agent}; allowed: {', '.join(sorted(fields))}")
+    where = f"[space.{name}]"
+    if not isinstance(spec, dict):
+        raise _fail(path, f"{where} must be a table with values or low/high")
+    if "values" in spec:
+        if set(spec) != {"values"}:
+            raise _fail(path, f"{where} has values, so it cannot also have "
+                              f"{', '.join(sorted(set(spec) - {'values'}))}")
+        values = spec["values"]
+        if not isinstance(values, list) or not values:
+            raise _fail(path, f"{where} values must be a non-empty list")
+        for v in values:
+            if not _plain(v):
+                raise _fail(path, f"{where} values must be numbers, strings, booleans or lists "
+                                  f"of them, got {v!r}")
+        # A topology given as a TOML array becomes "512,256,128": Optuna's categorical
+        # choices must be scalars (and strings read well in the dashboard).
+        values = [",".join(map(str, v)) if isinstance(v, list) else v for v in values]
+        return Param(name, values=tuple(values))
+    if "low" not in spec or "high" not in spec:
+        raise _fail(path, f"{where} needs values = [...] or low and high")
+    extra = set(spec) - {"low", "high", "log"}
+    if extra:
+        raise _fail(path, f"{where} unknown key(s) {sorted(extra)}; a range has low, high and "
+                          "log")
+    if sampler == "grid":
+        raise _fail(path, f"{where} is a range; the grid sampler needs values")
+    kind = fields[name]
+    if kind not in (int, float):
+        raise _fail(path, f"{where} is a range, but {name} is not a number field: give values "
+                          "= [...]")
+    low, high, log = spec["low"], spec["high"], spec.get("log", False)
+    if not (_number(low) and _number(high) and math.isfinite(low) and math.isfinite(high)):
+        raise _fail(path, f"{where} low and high must be finite numbers, got {low!r} and "
+                          f"{high!r}")
+    if kind is int and not (isinstance(low, int) and isinstance(high, int)):
+        raise _fail(path, f"{where} {name} is an integer field: low and high must be whole "
+                          f"numbers, got {low!r} and {high!r}")
+    if not low < high:
+        raise _fail(path, f"{where} needs low < high")
+    if not isinstance(log, bool):
+        raise _fail(path, f"{where} log must be true or false, got {log!r}")
+    if log and low <= 0:
+        raise _fail(path, f"{where} log = true needs low > 0, got {low!r}")
+    return Param(name, low=low, high=high, log=log, integer=kind is int)

@@ -24,16 +24,21 @@ How the work is shared, on one machine or many:
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import logging
 import math
 import multiprocessing
 import os
 import signal
 import socket
 import sys
+import threading
 import time
 import uuid
 import zlib
 from collections.abc import Callable
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -134,7 +139,34 @@ def _queued_params(trial: optuna.trial.FrozenTrial) -> dict[str, Any]:
 
 
 def _log(message: str) -> None:
-    print(message, file=sys.stderr, flush=True)
+    with contextlib.suppress(OSError):  # a worker outliving the terminal it printed to
+        print(message, file=sys.stderr, flush=True)
+
+
+class _NoInterruptTracebacks(logging.Filter):
+    """Optuna logs a trial stopped by Ctrl-C or SIGTERM as a failure, with the traceback of
+    the KeyboardInterrupt, then its value; the stop has its own line (see ``work``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._follows: str | None = None  # the start of the record that comes after one dropped
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        if self._follows is not None and message.startswith(self._follows):
+            self._follows = None
+            return False
+        if record.exc_info and isinstance(record.exc_info[1], KeyboardInterrupt):
+            self._follows = message.split(" failed with parameters")[0] + " failed with value"
+            return False
+        return True
+
+
+def _quiet_optuna() -> None:
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    for handler in logging.getLogger("optuna").handlers:
+        if not any(isinstance(f, _NoInterruptTracebacks) for f in handler.filters):
+            handler.addFilter(_NoInterruptTracebacks())
 
 
 def _objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, artifacts: Path
@@ -290,26 +322,90 @@ def work(study: optuna.Study, defn: StudyDef, runs_root: Path, progress: bool,
     while True:
         states = _states(study)
         if states.get(TrialState.WAITING):
+            failed_before = _failed_here(study)
             try:
                 study.optimize(objective, n_trials=1, catch=(Exception,))
             except (optuna.exceptions.UpdateFinishedTrialError, ValueError) as exc:
                 # The trial was finished by another worker (taken for dead): go on.
                 _log(f"{label}a trial was ended elsewhere while it ran here: {exc}")
+            except KeyboardInterrupt:
+                _log(f"{label}{_stopped(study, failed_before)}")
+                raise Stopped from None
             ran += 1
             _log_trial(study, label)
             continue
-        if not states.get(TrialState.RUNNING) or not heartbeat:
+        if not states.get(TrialState.RUNNING):
             return ran
-        # Another worker's trial is running: if that worker died, its heartbeat stops, the
-        # trial is failed and queued again here, and this worker runs it.
-        time.sleep(1.0)
-        fail_stale_trials(study)
+        if heartbeat:
+            # Another worker's trial is running: if that worker died, its heartbeat stops,
+            # the trial is failed and queued again here, and this worker runs it.
+            time.sleep(1.0)
+            fail_stale_trials(study)
+        elif _running_on_this_machine(study):
+            # No heartbeat (a journal file), but its worker is a live process here: wait for
+            # its result, so that this one's table and count include it.
+            time.sleep(1.0)
+        else:
+            return ran
+
+
+class Stopped(KeyboardInterrupt):
+    """A stop (Ctrl-C, SIGTERM, the parent's death) after its one line was printed."""
+
+
+def _mine(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
+    return [t for t in study.get_trials(deepcopy=False)
+            if t.state != TrialState.WAITING and t.user_attrs.get("worker", "").endswith(
+                f":{os.getpid()}")]
+
+
+def _failed_here(study: optuna.Study) -> dict[int, dict[str, Any]]:
+    """This process's failed trials: number → parameters."""
+    return {t.number: t.params for t in _mine(study) if t.state == TrialState.FAIL}
+
+
+def _stopped(study: optuna.Study, failed_before: dict[int, dict[str, Any]]) -> str:
+    """The line a stopped worker prints: which trial it left, and what becomes of it."""
+    try:
+        left = {n: p for n, p in _failed_here(study).items() if n not in failed_before}
+    except Exception:  # the storage is gone too: say what is known
+        left = {}
+    if not left:
+        return "stopped"
+    number = max(left)
+    return (f"stopped: trial {number} {left[number]} is marked failed; the same command runs "
+            "it again")
+
+
+def _running_on_this_machine(study: optuna.Study) -> bool:
+    """Whether another live process on this machine runs one of the study's trials (or has
+    just taken one, and not yet named itself on it)."""
+    host = socket.gethostname()
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        worker = t.user_attrs.get("worker")
+        if worker is None:
+            started = t.datetime_start
+            if started is not None and (datetime.now() - started).total_seconds() < 30:
+                return True
+            continue
+        where, _, pid = worker.rpartition(":")
+        if where == host and pid.isdigit() and int(pid) != os.getpid() and _alive(int(pid)):
+            return True
+    return False
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's: alive
+        return True
+    return True
 
 
 def _log_trial(study: optuna.Study, label: str) -> None:
-    mine = [t for t in study.get_trials(deepcopy=False)
-            if t.state != TrialState.WAITING and t.user_attrs.get("worker", "").endswith(
-                f":{os.getpid()}")]
+    mine = _mine(study)
     if not mine:
         return
     t = max(mine, key=lambda t: t.number)
@@ -321,18 +417,62 @@ def _log_trial(study: optuna.Study, label: str) -> None:
 
 
 def _worker_main(defn: StudyDef, url: str, runs_root: str, heartbeat_s: float,
-                 index: int) -> None:
-    single_thread_torch()
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    storage = open_storage(url, heartbeat_s)
-    study = optuna.load_study(study_name=study_name(defn), storage=storage,
-                              pruner=_pruner(defn))
-    study.sampler = _sampler(defn, _sampler_seed(study, index))
+                 index: int, parent: int) -> None:
+    label = f"[worker {index}] "
+    _stop_once()
+    _end_with(parent)
+    # Started with these blocked (see _run_workers): one sent while this process was still
+    # starting is delivered now, inside the try below.
     try:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+        single_thread_torch()
+        _quiet_optuna()
+        storage = open_storage(url, heartbeat_s)
+        study = optuna.load_study(study_name=study_name(defn), storage=storage,
+                                  pruner=_pruner(defn))
+        study.sampler = _sampler(defn, _sampler_seed(study, index))
         work(study, defn, Path(runs_root), False, artifact_dir(url),
-             isinstance(storage, optuna.storages.RDBStorage), label=f"[worker {index}] ")
-    except KeyboardInterrupt:
+             isinstance(storage, optuna.storages.RDBStorage), label=label)
+    except Stopped:
         sys.exit(130)
+    except KeyboardInterrupt:
+        _log(f"{label}stopped")
+        sys.exit(130)
+    except UsageError as exc:
+        _log(f"{label}safedrl: error: {exc}")
+        sys.exit(2)
+
+
+def _stop_once() -> None:
+    """The first SIGINT or SIGTERM stops this worker as at Ctrl-C (its trial is marked failed,
+    its run folder completed); later ones, from the parent, its death watch or the terminal,
+    are ignored rather than break that clean-up. The parent kills a worker that hangs."""
+    def stop(signum, frame) -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _end_with(parent: int) -> None:
+    """Stop this worker (SIGINT, as at Ctrl-C) when its parent dies, even by SIGKILL, rather
+    than leave it training with no one to wait for it: the kernel's parent-death signal on
+    Linux, and a thread watching the parent's pid where that is missing or came too late."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGINT)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def run_study(defn: StudyDef, storage: str = DEFAULT_STORAGE,
@@ -342,7 +482,7 @@ def run_study(defn: StudyDef, storage: str = DEFAULT_STORAGE,
     processes (1: in this process)."""
     if workers < 1:
         raise UsageError(f"--workers must be >= 1, got {workers}")
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    _quiet_optuna()
     opened = open_storage(storage, heartbeat_s)
     name = study_name(defn)
     study = optuna.create_study(study_name=name, storage=opened, pruner=_pruner(defn),
@@ -374,44 +514,61 @@ def _check_heartbeat(study: optuna.Study, name: str, heartbeat_s: float) -> None
                          "value to every worker of it")
 
 
+STOP_WAIT_S = 30.0  # for stopped workers to complete their run folders, before they are killed
+
+
 def _run_workers(defn: StudyDef, url: str, runs_root: str | Path, heartbeat_s: float,
                  workers: int) -> None:
     # spawn, not fork: torch and PyBullet hold threads and state a fork would copy half-made.
     ctx = multiprocessing.get_context("spawn")
-    procs = [ctx.Process(target=_worker_main, args=(defn, url, str(runs_root), heartbeat_s, i),
+    procs = [ctx.Process(target=_worker_main,
+                         args=(defn, url, str(runs_root), heartbeat_s, i, os.getpid()),
                          name=f"study-worker-{i}") for i in range(workers)]
-    for p in procs:
-        p.start()
-    _log(f"started {workers} workers: pids {', '.join(str(p.pid) for p in procs)}")
+    stopping = False
+
     # A SIGTERM (a scheduler, `timeout`, `kill PID`) or a SIGINT sent to this process alone
     # must stop the workers too, not leave them training: each is asked to stop as at Ctrl-C
-    # (its trial is marked failed, its run folder completed), then made to.
+    # (its trial is marked failed, its run folder completed; a worker heeds the first ask).
     def stop_workers(signum, frame) -> None:
-        for p in procs:
-            if p.is_alive():
-                os.kill(p.pid, signal.SIGINT)
-        raise KeyboardInterrupt
+        nonlocal stopping
+        _ask_to_stop(procs)
+        if not stopping:
+            stopping = True
+            raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGTERM, stop_workers)
     try:
+        # The workers inherit the blocked signals: a stop that comes while one is starting
+        # waits until it can stop cleanly, instead of breaking its start-up with a traceback.
+        # Multiprocessing's resource tracker is started first: its start unblocks them.
+        from multiprocessing import resource_tracker
+
+        resource_tracker.ensure_running()
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            for p in procs:
+                p.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        _log(f"started {workers} workers: pids {', '.join(str(p.pid) for p in procs)}")
         for p in procs:
             p.join()
     except KeyboardInterrupt:
-        # A Ctrl-C at the terminal reached the workers already, a SIGTERM was passed on:
-        # give them time to complete their run folders, then ask again, then make them.
-        for wait_s, last_resort in ((20.0, None), (10.0, "interrupt"), (5.0, "terminate")):
-            deadline = time.monotonic() + wait_s
+        stopping = True
+        _ask_to_stop(procs)  # a Ctrl-C at the terminal reached them already: no matter
+        try:
+            deadline = time.monotonic() + STOP_WAIT_S
             for p in procs:
-                p.join(timeout=max(0.0, deadline - time.monotonic()))
-            alive = [p for p in procs if p.is_alive()]
-            if not alive:
-                break
-            for p in alive:
-                if last_resort == "interrupt":
-                    os.kill(p.pid, signal.SIGINT)
-                elif last_resort == "terminate":
-                    p.terminate()
-                    p.join(timeout=5)
+                if p.pid is not None:
+                    p.join(timeout=max(0.0, deadline - time.monotonic()))
+        except KeyboardInterrupt:  # a second Ctrl-C: stop waiting
+            pass
+        for i, p in enumerate(procs):
+            if p.pid is not None and p.is_alive():
+                p.kill()
+                p.join(timeout=5)
+                _log(f"worker {i} (pid {p.pid}) did not stop: killed; its trial is run again "
+                     "by running the same command again")
         raise
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -420,6 +577,13 @@ def _run_workers(defn: StudyDef, url: str, runs_root: str | Path, heartbeat_s: f
             how = f"signal {-p.exitcode}" if p.exitcode < 0 else f"exit status {p.exitcode}"
             _log(f"worker {i} (pid {p.pid}) ended with {how}; its trial is run again by a "
                  "worker still alive, or by running the same command again")
+
+
+def _ask_to_stop(procs: list[multiprocessing.process.BaseProcess]) -> None:
+    for p in procs:
+        if p.pid is not None and p.is_alive():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signal.SIGINT)
 
 
 def write_study_note(study: optuna.Study, defn: StudyDef) -> None:
@@ -491,3 +655,9 @@ def best_safe_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
     safe = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
             if is_safe_trial(t)]
     return max(safe, key=lambda t: t.value) if safe else None
+
+
+def still_running(study: optuna.Study) -> int:
+    """Trials marked running: once this process's workers are done, another process's (on
+    another machine, or one gone from a journal file, which has no heartbeat to tell)."""
+    return len(study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)))

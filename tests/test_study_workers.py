@@ -217,26 +217,76 @@ def test_dashboard_without_a_storage_is_one_line(in_tmp, capsys):
     assert "no study storage" in err and len(err.strip().splitlines()) == 1
 
 
-def test_sigterm_to_the_parent_stops_its_workers(tmp_path):
-    path = _study_file(tmp_path, "[1e-3, 3e-3]", steps=20000)
-    proc = _cli(tmp_path, "study", str(path), "--workers", "2", "--quiet")
+def _running_trial_pids(tmp_path: Path, path: Path, proc: subprocess.Popen) -> list[int]:
+    """The pids of the workers seen running a trial, once one is."""
     url = f"sqlite:///{tmp_path}/safedrl-studies.db"
-    deadline = time.time() + 120
-    running = []
-    while not running and time.time() < deadline:
+    deadline = time.time() + 180
+    pids: list[int] = []
+    while not pids and time.time() < deadline and proc.poll() is None:
         time.sleep(0.5)
         try:
             running = _load(url, path).get_trials(states=(TrialState.RUNNING,))
         except Exception:  # not created yet
             continue
-    assert running, "no trial was seen running"
-    pids = [int(t.user_attrs["worker"].rsplit(":", 1)[1]) for t in running
-            if "worker" in t.user_attrs]
+        pids = [int(t.user_attrs["worker"].rsplit(":", 1)[1]) for t in running
+                if "worker" in t.user_attrs]
+    assert pids, "no trial was seen running"
+    return pids
+
+
+def _worker_pids(parent: int) -> list[int]:
+    """The parent's multiprocessing workers (not its resource tracker), from /proc."""
+    children = Path(f"/proc/{parent}/task/{parent}/children").read_text().split()
+    return [int(c) for c in children
+            if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
+
+
+def _alive(pid: int) -> bool:
+    """Running, not a zombie left for whoever adopted it to reap."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+def test_sigterm_to_the_parent_stops_its_workers(tmp_path):
+    path = _study_file(tmp_path, "[1e-3, 3e-3]", steps=20000)
+    proc = _cli(tmp_path, "study", str(path), "--workers", "2", "--quiet")
+    pids = _running_trial_pids(tmp_path, path, proc)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=90)
     assert proc.returncode == 130, err
     for pid in pids:  # the workers are gone, not left training on their own
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
+    url = f"sqlite:///{tmp_path}/safedrl-studies.db"
     states = {t.state for t in _load(url, path).trials}
     assert TrialState.RUNNING not in states and TrialState.FAIL in states
+    # One line per worker, saying what became of its trial; none of Optuna's tracebacks.
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    for i in range(2):
+        lines = [line for line in err.splitlines() if line.startswith(f"[worker {i}] stopped")]
+        assert len(lines) == 1, err
+    assert "is marked failed; the same command runs it again" in err
+    assert err.strip().splitlines()[-1] == "safedrl: interrupted; what was written is kept"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_end_when_their_parent_is_killed(tmp_path):
+    path = _study_file(tmp_path, "[1e-3, 3e-3]", steps=20000)
+    proc = _cli(tmp_path, "study", str(path), "--workers", "2", "--quiet")
+    _running_trial_pids(tmp_path, path, proc)  # one is in mid-trial, the other may be too
+    pids = _worker_pids(proc.pid)
+    assert len(pids) == 2, pids
+    proc.kill()  # SIGKILL: the parent cannot pass anything on
+    proc.wait(timeout=30)
+    try:
+        deadline = time.time() + 60  # each completes its run folder first
+        while any(_alive(pid) for pid in pids) and time.time() < deadline:
+            time.sleep(0.5)
+        assert not [pid for pid in pids if _alive(pid)], "workers outlived their parent"
+    finally:
+        for pid in pids:  # whatever this test left behind
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        proc.communicate(timeout=30)

@@ -46,7 +46,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--storage", help="as for `safedrl study` (default "
                    "sqlite:///safedrl-studies.db)")
     d.add_argument("--host", default="127.0.0.1",
-                   help="address to bind (default 127.0.0.1: this machine only)")
+                   help="address to bind (default 127.0.0.1: this machine only; look from "
+                   "elsewhere through an SSH tunnel: ssh -L 8080:127.0.0.1:8080 user@machine)")
+    d.add_argument("--allow-remote", action="store_true",
+                   help="let --host be an address other machines reach; the dashboard has no "
+                   "login: anyone who can reach the port can change and delete studies")
     d.add_argument("--port", type=int, default=8080, help="default 8080")
     d.add_argument("--artifacts", help="folder of the trials' curves (default beside the "
                    "SQLite file, else ./safedrl-artifacts)")
@@ -61,10 +65,12 @@ def cmd_study(args: argparse.Namespace) -> int:
         best_safe_trial,
         open_storage,
         run_study,
+        still_running,
         study_name,
         trial_rows,
         unfinished,
     )
+    from studies.storage import mask_url
 
     path = STUDIES.get(args.name) or Path(args.name)
     if args.name not in STUDIES and args.name.endswith(".toml") and not path.is_file():
@@ -74,15 +80,14 @@ def cmd_study(args: argparse.Namespace) -> int:
                          "path to a study TOML file")
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    # Every check of the study, the env included, before the storage is opened (and made).
     defn = load_study(path, {"agent": args.agent, "env": args.env, "steps": args.steps,
                              "seeds": args.seeds, "trials": args.trials})
-    from envs import resolve_env_id
-
-    resolve_env_id(defn.env)
     url = args.storage or DEFAULT_STORAGE
     open_storage(url, args.heartbeat)  # unreachable storage: fail before anything runs
     print(f"study {study_name(defn)}: {defn.n_trials} trials × {defn.seeds} seed(s) × "
-          f"{defn.steps:,} steps, {args.workers} worker(s), storage {url}", file=sys.stderr)
+          f"{defn.steps:,} steps, {args.workers} worker(s), storage {mask_url(url)}",
+          file=sys.stderr)
     start = time.perf_counter()
     study = run_study(defn, url, runs_root=args.runs, progress=not args.quiet,
                       workers=args.workers, heartbeat_s=args.heartbeat)
@@ -114,21 +119,28 @@ def cmd_study(args: argparse.Namespace) -> int:
         files = study_report(study, out)
         print("report: " + ", ".join(str(f) for f in files))
     left = unfinished(study, defn)
-    if left:
-        print(f"safedrl: {left} trial(s) did not finish (their errors are above); run the "
-              "same command again to retry them", file=sys.stderr)
+    running = still_running(study)  # by a process this one cannot wait for
+    if left > running:
+        print(f"safedrl: {left - running} trial(s) did not finish (their errors are above); "
+              "run the same command again to retry them", file=sys.stderr)
+        return 1
+    if running:
+        print(f"safedrl: {running} trial(s) are still running in another process on this "
+              "storage (a journal file has no heartbeat: if that process is gone, mark them "
+              "failed, and the same command runs them again)", file=sys.stderr)
         return 1
     return 0
 
 
 def cmd_dashboard(args: argparse.Namespace) -> int:
-    from studies.storage import DEFAULT_STORAGE, artifact_dir, local_file, open_storage
+    from studies.storage import DEFAULT_STORAGE, artifact_dir, local_file, mask_url, open_storage
 
+    warning = remote_warning(args.host, args.allow_remote)  # before anything is opened
     url = args.storage or DEFAULT_STORAGE
     local = local_file(url)
     if local is not None and not local.is_file():
-        raise UsageError(f"no study storage at {url!r}: run `safedrl study …` first, or give "
-                         "--storage")
+        raise UsageError(f"no study storage at {mask_url(url)!r}: run `safedrl study …` first, "
+                         "or give --storage")
     if not 0 < args.port < 65536:
         raise UsageError(f"--port must lie in 1..65535, got {args.port}")
     import socket
@@ -145,8 +157,11 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
 
     artifacts = Path(args.artifacts) if args.artifacts else artifact_dir(url)
     artifacts.mkdir(parents=True, exist_ok=True)
-    print(f"optuna-dashboard on http://{args.host}:{args.port}/ (storage {url}, curves in "
-          f"{artifacts}); Ctrl-C stops it", file=sys.stderr)
+    if warning:
+        print(f"safedrl: warning: {warning}", file=sys.stderr)
+    where = f"[{args.host}]" if ":" in args.host else args.host  # an IPv6 address
+    print(f"optuna-dashboard on http://{where}:{args.port}/ (storage {mask_url(url)}, "
+          f"curves in {artifacts}); Ctrl-C stops it", file=sys.stderr)
     try:
         run_server(storage, host=args.host, port=args.port,
                    artifact_store=FileSystemArtifactStore(str(artifacts)))
@@ -154,3 +169,33 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
         raise UsageError(f"cannot serve on {args.host}:{args.port}: {exc.strerror or exc}"
                          ) from None
     return 0
+
+
+def is_loopback(host: str) -> bool:
+    """127.0.0.0/8, ::1 (also as ::ffff:127.x.y.z) or localhost: reachable from this machine
+    only."""
+    import ipaddress
+
+    if host.lower().rstrip(".") == "localhost":
+        return True
+    try:
+        address = ipaddress.ip_address(host.strip("[]"))
+    except ValueError:  # another host name: it may resolve to anything
+        return False
+    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
+        address = address.ipv4_mapped
+    return address.is_loopback
+
+
+def remote_warning(host: str, allow_remote: bool) -> str | None:
+    """None for a loopback --host; the warning to print for another one with
+    --allow-remote; a UsageError without it (optuna-dashboard has no authentication)."""
+    if is_loopback(host):
+        return None
+    risk = ("optuna-dashboard has no login: anyone who can reach this port can change and "
+            "delete studies")
+    if not allow_remote:
+        raise UsageError(f"--host {host!r} is not a loopback address and {risk}; look from "
+                         "elsewhere through an SSH tunnel (ssh -L 8080:127.0.0.1:8080 "
+                         "user@machine), or add --allow-remote to serve it there anyway")
+    return f"serving on {host} to the network: {risk}"

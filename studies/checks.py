@@ -1,0 +1,93 @@
+"""Whether a parsed study can run at all, checked before its storage is touched.
+
+Every trial of a study that cannot run fails the same way, and each rerun queues it again:
+so the search space's points are built into the agent's config (its ``__post_init__`` range
+checks, and those between fields such as ``batch_size <= n_steps``), and the env is made once
+to see that the agent fits its spaces and that a shield the space asks for exists there.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, Any
+
+from safedrl.agents import AGENTS
+from safedrl.config import apply_overrides
+from safedrl.errors import UsageError
+from safedrl.shield import shield_name
+from safedrl.training import build_config
+
+if TYPE_CHECKING:
+    from studies.definition import Param, StudyDef
+
+MAX_POINTS = 1024  # beyond this many corner points, each parameter is checked on its own
+
+
+def check_runnable(defn: StudyDef) -> None:
+    """A UsageError naming what cannot run: a point of the space, or the agent on the env."""
+    base = build_config(defn.agent, defn.fixed)
+    what = f"{defn.agent} config"
+    shields = {shield_name(base)}
+    for point in _points(defn.space):
+        try:
+            config = apply_overrides(base, point, what)
+        except UsageError as exc:
+            at = ", ".join(f"{k} = {v!r}" for k, v in point.items())
+            raise UsageError(f"study file {str(defn.path)!r}: at {at} in the search space: "
+                             f"{exc}") from None
+        shields.add(shield_name(config))
+    _check_env(defn, shields - {""})
+
+
+def _corners(p: Param) -> list[Any]:
+    """The values of a parameter where a range check would fail first: each choice, or the
+    ends of a range (the configs' checks are bounds, so the inside passes if both ends do)."""
+    if p.values is not None:
+        return list(p.values)
+    return [p.low, p.high]
+
+
+def _points(space: tuple[Param, ...]) -> Iterator[dict[str, Any]]:
+    """Every combination of the parameters' corners (checks between fields need them
+    together); for a space too large for that, each parameter's corners with the others at
+    their first."""
+    corners = {p.name: _corners(p) for p in space}
+    size = 1
+    for values in corners.values():
+        size *= len(values)
+    if size <= MAX_POINTS:
+        for combo in itertools.product(*corners.values()):
+            yield dict(zip(corners, combo, strict=True))
+        return
+    first = {name: values[0] for name, values in corners.items()}
+    for name, values in corners.items():
+        for v in values:
+            yield {**first, name: v}
+
+
+def _check_env(defn: StudyDef, shields: set[str]) -> None:
+    from controllers import controller_class
+    from envs import make_env
+
+    try:
+        env = make_env(defn.env)
+    except UsageError:
+        raise
+    except Exception as exc:  # a gymnasium id whose package is missing, a broken env …
+        first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(
+            exc).__name__
+        raise UsageError(f"cannot make env {defn.env!r}: {first}") from None
+    try:
+        problem = AGENTS[defn.agent].unsupported(env.observation_space, env.action_space)
+        if problem:
+            raise UsageError(f"study file {str(defn.path)!r}: {problem} (env {defn.env})")
+        env_id = env.spec.id if env.spec else defn.env
+        for shield in sorted(shields):
+            try:
+                controller_class(shield, env_id)
+            except UsageError as exc:
+                raise UsageError(f"study file {str(defn.path)!r}: shield {shield!r}: {exc}"
+                                 ) from None
+    finally:
+        env.close()
