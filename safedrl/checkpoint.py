@@ -20,7 +20,8 @@ def save_checkpoint(path: str | Path, *, agent: str, env: str, config: dict[str,
                     state: dict[str, Any], steps: int) -> None:
     """Write to a temporary file in the same folder, then rename over ``path``."""
     path = Path(path)
-    payload = {"format": FORMAT, "agent": agent, "env": env, "config": json.dumps(config),
+    payload = {"format": FORMAT, "agent": agent, "env": env,
+               "config": json.dumps(config, allow_nan=False),
                "steps": int(steps), "state": state}
     fd, tmp = tempfile.mkstemp(prefix=".ckpt-", suffix=".tmp", dir=path.parent)
     try:
@@ -47,17 +48,70 @@ def load_checkpoint(path: str | Path, expected_agent: str | None = None) -> dict
                          f"safedrl checkpoint): {reason}") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise UsageError(f"{str(path)!r} is not a safedrl checkpoint (expected format {FORMAT})")
+    _check_structure(path, payload)
     if expected_agent is not None and payload["agent"] != expected_agent:
         raise UsageError(f"checkpoint {str(path)!r} holds a {payload['agent']} agent, "
                          f"not {expected_agent}")
-    payload["config"] = json.loads(payload["config"])
+    try:
+        config = json.loads(payload["config"])
+    except ValueError:
+        config = None
+    if not isinstance(config, dict):
+        raise UsageError(f"checkpoint {str(path)!r} is malformed: its config is not a JSON "
+                         "object")
+    payload["config"] = config
     return payload
+
+
+# What a checkpoint holds, as save_checkpoint writes it.
+_FIELDS = {"agent": str, "env": str, "config": str, "steps": int, "state": dict}
+
+
+def _check_structure(path: Path, payload: dict[str, Any]) -> None:
+    """Every field there with its type, and tensors where the networks are: a file that
+    torch reads but save_checkpoint did not write is one line of error, not a traceback."""
+    def bad(what: str) -> UsageError:
+        return UsageError(f"checkpoint {str(path)!r} is malformed: {what}")
+
+    for key, tp in _FIELDS.items():
+        if key not in payload:
+            raise bad(f"it has no {key!r}")
+        if not isinstance(payload[key], tp) or isinstance(payload[key], bool):
+            raise bad(f"its {key!r} is {_a(type(payload[key]))}, not {_a(tp)}")
+    if payload["steps"] < 0:
+        raise bad(f"its steps are negative ({payload['steps']})")
+    state = payload["state"]
+    modules = state.get("modules")
+    if not isinstance(modules, dict) or not all(isinstance(m, dict) for m in modules.values()):
+        raise bad("its state holds no networks (state['modules'] is not a dict of dicts)")
+    for key in ("optimizers", "extra"):
+        if not isinstance(state.get(key, {}), dict):
+            raise bad(f"its state[{key!r}] is not a dict")
+    for name, module in modules.items():
+        for key, tensor in module.items():
+            if not isinstance(tensor, torch.Tensor):
+                raise bad(f"{name}.{key} is {_a(type(tensor))}, not a tensor")
+    # Weights a diverged run left would act (NaN Q-values argmax to action 0) and could even
+    # be certified safe: refuse them here, whoever loads the file.
+    for name, tensors in [*modules.items(), ("extra", state.get("extra", {}))]:
+        for key, tensor in tensors.items():
+            if (isinstance(tensor, torch.Tensor) and tensor.is_floating_point()
+                    and not bool(torch.isfinite(tensor).all())):
+                raise UsageError(f"checkpoint {str(path)!r} holds non-finite values (NaN or "
+                                 f"inf) in {name}.{key}: the run diverged; use a checkpoint "
+                                 "saved before it")
+
+
+def _a(tp: type) -> str:
+    name = tp.__name__
+    return f"an {name}" if name[0] in "aeiou" else f"a {name}"
 
 
 def load_agent(path: str | Path, observation_space, action_space,
                expected_agent: str | None = None):
     """Rebuild the agent a checkpoint holds, for an env with the given spaces."""
     from safedrl.agents import AGENTS
+    from safedrl.agents.base import size_problem
     from safedrl.config import config_from_dict
 
     payload = load_checkpoint(path, expected_agent)
@@ -69,7 +123,13 @@ def load_agent(path: str | Path, observation_space, action_space,
     problem = cls.unsupported(observation_space, action_space)
     if problem:
         raise UsageError(f"checkpoint {str(path)!r} (trained on {payload['env']}): {problem}")
-    config = config_from_dict(cls.Config, payload["config"])
+    try:
+        config = config_from_dict(cls.Config, payload["config"])
+    except UsageError as exc:
+        raise UsageError(f"checkpoint {str(path)!r} is malformed: {exc}") from None
+    problem = size_problem(cls, config, observation_space, action_space)
+    if problem:  # sizes no run of ours could have had: checked before building anything
+        raise UsageError(f"checkpoint {str(path)!r}: {problem}")
     agent = cls(observation_space, action_space, config)
     try:
         agent.load_state_dict(payload["state"])
@@ -77,4 +137,7 @@ def load_agent(path: str | Path, observation_space, action_space,
         first = str(exc).splitlines()[0][:160]
         raise UsageError(f"checkpoint {str(path)!r} was trained on {payload['env']} and does "
                          f"not fit this env: {first}") from None
+    except (TypeError, AttributeError, IndexError) as exc:  # e.g. an optimizer state mangled
+        first = str(exc).splitlines()[0][:160]
+        raise UsageError(f"checkpoint {str(path)!r} is malformed: {first}") from None
     return agent, payload

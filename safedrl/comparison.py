@@ -14,7 +14,6 @@ caller chose, and controllers arrive already built.
 
 from __future__ import annotations
 
-import json
 import math
 import multiprocessing
 import os
@@ -32,6 +31,7 @@ import numpy as np
 from safedrl.decider import Decider
 from safedrl.evaluation import EvalResult, evaluate
 from safedrl.metrics import interactions_to_convergence
+from safedrl.reports import to_json
 from safedrl.safety import SafetySummary, clopper_pearson_upper
 from safedrl.seeding import seed_everything, single_thread_torch
 from safedrl.shield import shield_name
@@ -360,5 +360,5 @@ def seed_band(curves: Sequence[Sequence[dict[str, float]]], key: str
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
     tmp = path.with_name(f".{path.name}.tmp")  # readers never see half a file
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.write_text(to_json(data, indent=2) + "\n")
     os.replace(tmp, path)

@@ -29,6 +29,8 @@ def _type_name(tp: Any) -> str:
         return "one of " + ", ".join(repr(a) for a in get_args(tp))
     if origin is tuple:
         return "a tuple of integers such as 256,256,128"
+    if tp is float:
+        return "a finite float"
     if origin in (typing.Union, types.UnionType):
         return " or ".join(_type_name(a) for a in get_args(tp))
     if tp is type(None):
@@ -108,8 +110,11 @@ def coerce(value: Any, tp: Any) -> Any:
     if tp is float:
         if isinstance(value, bool):
             raise ValueError(value)
-        f = float(value)
-        if math.isnan(f):
+        try:
+            f = float(value)
+        except (TypeError, OverflowError):  # a list, or an int beyond a float (from JSON)
+            raise ValueError(value) from None
+        if not math.isfinite(f):  # NaN or ±inf: no field means "unbounded" by it
             raise ValueError(value)
         return f
     if tp is str:
@@ -161,12 +166,23 @@ def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
     return apply_overrides(cls(), data)
 
 
+# Bounds on an MLP, checked before anything is built: a wider layer or a deeper stack is a
+# typo (topology=1000000000000), not an experiment; the memory check in prepare_run and
+# load_agent covers what is within them but still does not fit.
+MAX_WIDTH = 65_536
+MAX_DEPTH = 64
+
+
 def check_network(topology: tuple[int, ...], activation: str) -> None:
     """Range checks shared by every config that builds an MLP."""
     from safedrl.networks import ACTIVATIONS
 
     check(len(topology) > 0 and all(h > 0 for h in topology),
           f"topology needs at least one layer of positive width, got {topology}")
+    check(len(topology) <= MAX_DEPTH,
+          f"topology has {len(topology)} layers; at most {MAX_DEPTH} are allowed")
+    check(max(topology) <= MAX_WIDTH,
+          f"topology widths must be at most {MAX_WIDTH:,}, got {max(topology):,}")
     check(activation in ACTIVATIONS,
           f"activation {activation!r} unknown; allowed: {', '.join(ACTIVATIONS)}")
 

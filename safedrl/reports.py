@@ -6,10 +6,35 @@ A result is called "Safe" only when the Clopper–Pearson bound holds at ε.
 from __future__ import annotations
 
 import csv
+import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+
+
+def json_ready(value: Any) -> Any:
+    """``value`` with NaN and ±inf as None (JSON has no such numbers: ``json.dumps`` would
+    write a bare NaN that JSON readers reject), numpy scalars as Python ones, tuples as
+    lists."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, Mapping):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(v) for v in value]
+    return value
+
+
+def to_json(value: Any, indent: int | None = None) -> str:
+    """Strict JSON text of ``value``: every JSON file and ``--json`` line goes through here."""
+    return json.dumps(json_ready(value), indent=indent, allow_nan=False)
 
 # (column title, formatter of one summary dict)
 COLUMNS: list[tuple[str, Any]] = [

@@ -2,7 +2,8 @@
 
 A run writes to its folder (``runs/<env>/<agent>/<run-id>/`` by default):
 
-- ``config.json``: agent, env, seed, budget and the resolved agent config;
+- ``config.json``: agent, env, seed, budget, the resolved agent config, and the CPU and kernel
+  paths it ran on (``safedrl.reproducible.kernel_record``);
 - ``metrics.csv``: one row per evaluation (step, return, cost, violations and bound, wall time);
 - ``episodes.csv``: one row per training episode (step, return, length, cost, violated);
 - ``diagnostics.csv``: the agent's own diagnostics (losses, KL, λ …) averaged over every
@@ -21,11 +22,11 @@ The default makes any registered gymnasium id, with the cost fields guaranteed.
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 import signal
 import sys
+import tempfile
 import threading
 import time
 from collections import defaultdict
@@ -38,17 +39,25 @@ import gymnasium as gym
 import numpy as np
 
 from safedrl.agents import AGENTS, Agent
+from safedrl.agents.base import size_problem
 from safedrl.checkpoint import save_checkpoint
 from safedrl.config import apply_overrides, config_to_dict
-from safedrl.errors import UsageError
+from safedrl.errors import DiskFull, UsageError, is_disk_full
 from safedrl.evaluation import evaluate
 from safedrl.metrics import METRICS_COLUMNS, interactions_to_convergence
+from safedrl.reports import to_json
+from safedrl.reproducible import kernel_record
 from safedrl.safety import DEFAULT_EPSILON, CostWrapper, EpisodeStats
 from safedrl.seeding import seed_everything, single_thread_torch
 from safedrl.shield import BackupMaker, deploy, shield_name
 
 EVAL_SEED = 1_000_000  # evaluation episodes use fixed seeds, apart from any training seed
 LOG_EVERY = 1_000  # env steps between TensorBoard points of the agent's diagnostics
+# Bounds on what a user can ask for: torch and numpy take 32-bit seeds everywhere; a budget
+# above 10^12 steps, or more episodes than 10^6 an evaluation, would never end.
+MAX_SEED = 2**32 - 1
+MAX_STEPS = 10**12
+MAX_EPISODES = 10**6
 
 EnvMaker = Callable[[str], gym.Env]
 # Called with each evaluation's metrics row; a returned string stops the run as "pruned" with
@@ -117,6 +126,49 @@ def build_config(agent: str, overrides: dict[str, Any] | None = None,
     return apply_overrides(config, overrides or {}, f"{agent} config")
 
 
+def check_seed(seed: int, flag: str = "--seed") -> None:
+    if not 0 <= seed <= MAX_SEED:
+        raise UsageError(f"{flag} must lie in [0, {MAX_SEED}], got {seed}")
+
+
+def check_episodes(episodes: int, flag: str = "--episodes") -> None:
+    if not 0 < episodes <= MAX_EPISODES:
+        raise UsageError(f"{flag} must lie in [1, {MAX_EPISODES:,}], got {episodes:,}")
+
+
+def check_out_folder(path: str | Path, what: str = "run folder", flag: str = "--out",
+                     must_be_empty: bool = True) -> None:
+    """Refuse a folder that is a file, not empty (when ``must_be_empty``), or cannot be made or
+    written, before anything is written: a probe folder made and removed again in the nearest
+    existing ancestor tells what the permission bits do not (root, a read-only mount, /proc)."""
+    path = Path(path)
+    try:
+        if path.exists():
+            if not path.is_dir():
+                raise UsageError(f"{what} {str(path)!r} exists and is not a folder; choose "
+                                 f"another {flag}")
+            if must_be_empty and any(path.iterdir()):
+                raise UsageError(f"{what} {str(path)!r} already exists and is not empty; "
+                                 f"choose another {flag}")
+            parent = path
+        else:
+            parent = next(p for p in path.parents if p.exists())
+            if not parent.is_dir():
+                raise UsageError(f"cannot make {what} {str(path)!r}: {str(parent)!r} is not a "
+                                 f"folder; choose another {flag}")
+    except OSError as exc:  # a folder on the way that we may not even look into
+        raise UsageError(f"cannot make {what} {str(path)!r}: {exc.strerror}; choose another "
+                         f"{flag}") from None
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UsageError(f"cannot write {what} {str(path)!r}: {str(parent)!r} is not writable; "
+                         f"choose another {flag}")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".safedrl-probe-", dir=parent))
+    except OSError as exc:
+        raise UsageError(f"cannot write {what} {str(path)!r}: {str(parent)!r} takes no new "
+                         f"folder ({exc.strerror}); choose another {flag}") from None
+
+
 def _unique_run_dir(base: Path, seed: int) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     candidate = base / f"seed{seed}-{stamp}"
@@ -137,10 +189,12 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     """Check every input of a run and choose its folder; raises UsageError on bad input."""
     if steps <= 0:
         raise UsageError(f"--steps must be a positive number of env steps, got {steps}")
-    if seed < 0:
-        raise UsageError(f"--seed must be >= 0, got {seed}")
+    if steps > MAX_STEPS:
+        raise UsageError(f"--steps must be at most {MAX_STEPS:,} env steps, got {steps:.3g}")
+    check_seed(seed)
     if eval_episodes <= 0:
         raise UsageError(f"--eval-episodes must be positive, got {eval_episodes}")
+    check_episodes(eval_episodes, "--eval-episodes")
     if eval_every is not None and eval_every <= 0:
         raise UsageError(f"--eval-every must be positive, got {eval_every}")
     config = build_config(agent, overrides, preset)
@@ -150,7 +204,9 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                          "gives none (the CLI and the studies do)")
     probe = env_maker(env)
     try:
-        problem = AGENTS[agent].unsupported(probe.observation_space, probe.action_space)
+        problem = (AGENTS[agent].unsupported(probe.observation_space, probe.action_space)
+                   or size_problem(AGENTS[agent], config, probe.observation_space,
+                                   probe.action_space))
         env_id = probe.spec.id if probe.spec else env
         threshold = probe.spec.reward_threshold if probe.spec else None
         if shield and not problem:
@@ -161,11 +217,10 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
         raise UsageError(f"{problem} (env {env})")
     if out is not None:
         run_dir = Path(out)
-        if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
-            raise UsageError(f"run folder {str(run_dir)!r} already exists and is not empty; "
-                             "choose another --out")
+        check_out_folder(run_dir)
     else:
         run_dir = _unique_run_dir(Path(runs_root) / env.replace("/", "_") / agent, seed)
+        check_out_folder(run_dir, flag="--out (the default is under the working folder)")
     # After every check, so that an error stays one line.
     # A rollout of n_steps updates at its last step; a replay agent only after learning_starts.
     for key, never in (("n_steps", lambda first: steps < first),
@@ -176,6 +231,10 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                   f"update ({key} is {first:,}): lower {key} or raise the budget",
                   file=sys.stderr)
     every = eval_every if eval_every is not None else max(1, steps // 20)
+    if every > steps:
+        print(f"safedrl: warning: --eval-every {every:,} exceeds the budget of {steps:,} steps: "
+              "the run is evaluated once, at its end", file=sys.stderr)
+        every = steps
     return RunSpec(agent, env, env_id, steps, seed, config, preset, run_dir, every,
                    eval_episodes, progress=progress, tensorboard=tensorboard,
                    threshold=threshold, env_maker=env_maker, backup_maker=backup_maker)
@@ -251,23 +310,32 @@ class _TensorBoard:
 def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     """Run ``spec`` to its budget, to Ctrl-C, to a stop asked by ``on_eval``, or until the agent
     diverges (a non-finite loss or evaluation return); the run folder is complete either way,
-    and ``summary.json`` says which ended it and why."""
+    and ``summary.json`` says which ended it and why.
+
+    A disk that fills up stops the run too: what was written is kept (the last checkpoint is
+    whole, being written atomically), ``summary.json`` says "disk full" if it still fits, and
+    :class:`~safedrl.errors.DiskFull` is raised after, saying so.
+    """
     single_thread_torch()
     seed_everything(spec.seed)
     run_dir = spec.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
     config_dict = config_to_dict(spec.config)
-    (run_dir / "config.json").write_text(json.dumps({
+    (run_dir / "config.json").write_text(to_json({
         "agent": spec.agent, "env": spec.env, "env_id": spec.env_id, "seed": spec.seed,
         "steps": spec.steps, "preset": spec.preset, "eval_every": spec.eval_every,
         "eval_episodes": spec.eval_episodes, "eval_seed": EVAL_SEED,
-        "reward_threshold": spec.threshold, "config": config_dict}, indent=2) + "\n")
+        "reward_threshold": spec.threshold, "config": config_dict,
+        # Another CPU type can train the same seed to another policy: say which ran this.
+        "kernels": kernel_record()}, indent=2) + "\n")
 
     env = spec.make_env()
     eval_env = spec.make_env()
     agent = AGENTS[spec.agent](env.observation_space, env.action_space, spec.config, spec.seed)
     env.action_space.seed(spec.seed)
 
+    # Each CSV is flushed with its header and at every evaluation: a run killed outright
+    # (kill -9, the machine's power) keeps every row up to its last evaluation.
     metrics_fh = open(run_dir / "metrics.csv", "w", newline="")
     metrics_csv = csv.DictWriter(metrics_fh, fieldnames=METRICS_COLUMNS)
     metrics_csv.writeheader()
@@ -277,6 +345,8 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     diagnostics_fh = open(run_dir / "diagnostics.csv", "w", newline="")
     diagnostics_csv = csv.writer(diagnostics_fh)
     diagnostics_csv.writerow(["step", "key", "value"])
+    for fh in (metrics_fh, episodes_fh, diagnostics_fh):
+        fh.flush()
     tb = _TensorBoard(spec.tensorboard, run_dir / "tb")
     progress = _Progress(spec.progress, spec.steps, f"{spec.agent} on {spec.env}")
 
@@ -288,8 +358,15 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     log_counts: dict[str, int] = defaultdict(int)
     start = time.perf_counter()
     step = 0
+    checkpoint_step: int | None = None
     status = "finished"
     stop_reason = None
+
+    def checkpoint() -> None:
+        nonlocal checkpoint_step
+        save_checkpoint(run_dir / "checkpoint.pt", agent=spec.agent, env=spec.env_id,
+                        config=config_dict, state=agent.state_dict(), steps=step)
+        checkpoint_step = step
 
     def do_eval() -> None:
         result = evaluate(agent, eval_env, spec.eval_episodes, EVAL_SEED, spec.agent, spec.env)
@@ -307,6 +384,9 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
         }
         recent_returns.clear()
         recent_costs.clear()
+        # The other CSVs first: when metrics.csv shows an evaluation, they hold its steps.
+        episodes_fh.flush()
+        diagnostics_fh.flush()
         metrics_csv.writerow(row)
         metrics_fh.flush()
         metrics.append(row)
@@ -314,104 +394,158 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
                                                   "violation_bound")}, step)
         if not math.isfinite(row["return_mean"]):  # keep the last good checkpoint
             raise _Stop("diverged", f"non-finite evaluation return at step {step}")
-        save_checkpoint(run_dir / "checkpoint.pt", agent=spec.agent, env=spec.env_id,
-                        config=config_dict, state=agent.state_dict(), steps=step)
+        checkpoint()
         progress.update(step, row["steps_per_s"], row["return_mean"], row["cost_mean"])
         if on_eval is not None:
             reason = on_eval(row)
             if reason:
                 raise _Stop("pruned", reason)
 
-    previous_sigterm = _stop_on_sigterm()
+    full: OSError | None = None  # the write that found the disk full
+    interrupts = _Interrupts()
+    interrupts.install()
     try:
-        obs, _ = env.reset(seed=spec.seed)
-        episode = EpisodeStats()
-        for step in range(1, spec.steps + 1):
-            action = agent.act(obs, explore=True)
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            episode.record(reward, info)
-            # Under a shield the agent learns from the action that was executed.
-            executed = info.get("executed_action", action)
-            logs = agent.observe(obs, executed, float(reward), float(info["cost"]), next_obs,
-                                 terminated, truncated)
-            if "shield" in info:
-                log_sums["shield_rate"] += info["shield"]
-                log_counts["shield_rate"] += 1
-            for key, value in logs.items():
-                if not math.isfinite(value):
-                    # An infinite value, or a NaN loss, means nothing learned after it counts;
-                    # a NaN elsewhere is an agent's "not measured yet" (a violation rate
-                    # before any episode has ended) and is left out of the means.
-                    if math.isinf(value) or "loss" in key:
-                        raise _Stop("diverged", f"non-finite {key} ({value}) at step {step}")
-                    continue
-                log_sums[key] += value
-                log_counts[key] += 1
-            if terminated or truncated:
-                train_episodes += 1
-                episodes_csv.writerow([step, episode.ret, episode.length, episode.cost,
-                                       int(episode.violated)])
-                recent_returns.append(episode.ret)
-                recent_costs.append(episode.cost)
-                tb.scalars("train", {"episode_return": episode.ret,
-                                     "episode_cost": episode.cost}, step)
-                obs, _ = env.reset()
-                episode = EpisodeStats()
-            else:
-                obs = next_obs
-            if step % LOG_EVERY == 0 and log_sums:
-                means = {k: log_sums[k] / log_counts[k] for k in log_sums}
-                tb.scalars("agent", means, step)
-                diagnostics_csv.writerows([step, k, f"{v:.6g}"] for k, v in means.items())
-                log_sums.clear()
-                log_counts.clear()
-                progress.update(step, step / (time.perf_counter() - start))
-            if step % spec.eval_every == 0 or step == spec.steps:
-                do_eval()
-    except _Stop as stop:
-        status, stop_reason = stop.status, stop.reason
-    except KeyboardInterrupt:
-        status = "interrupted"
-        # Keep what was learned: one more checkpoint at the step reached.
-        save_checkpoint(run_dir / "checkpoint.pt", agent=spec.agent, env=spec.env_id,
-                        config=config_dict, state=agent.state_dict(), steps=step)
+        try:
+            obs, _ = env.reset(seed=spec.seed)
+            episode = EpisodeStats()
+            for step in range(1, spec.steps + 1):
+                action = agent.act(obs, explore=True)
+                next_obs, reward, terminated, truncated, info = env.step(action)
+                episode.record(reward, info)
+                # Under a shield the agent learns from the action that was executed.
+                executed = info.get("executed_action", action)
+                logs = agent.observe(obs, executed, float(reward), float(info["cost"]),
+                                     next_obs, terminated, truncated)
+                if "shield" in info:
+                    log_sums["shield_rate"] += info["shield"]
+                    log_counts["shield_rate"] += 1
+                for key, value in logs.items():
+                    if not math.isfinite(value):
+                        # An infinite value, or a NaN loss, means nothing learned after it
+                        # counts; a NaN elsewhere is an agent's "not measured yet" (a violation
+                        # rate before any episode has ended) and is left out of the means.
+                        if math.isinf(value) or "loss" in key:
+                            raise _Stop("diverged", f"non-finite {key} ({value}) at step {step}")
+                        continue
+                    log_sums[key] += value
+                    log_counts[key] += 1
+                if terminated or truncated:
+                    train_episodes += 1
+                    episodes_csv.writerow([step, episode.ret, episode.length, episode.cost,
+                                           int(episode.violated)])
+                    recent_returns.append(episode.ret)
+                    recent_costs.append(episode.cost)
+                    tb.scalars("train", {"episode_return": episode.ret,
+                                         "episode_cost": episode.cost}, step)
+                    obs, _ = env.reset()
+                    episode = EpisodeStats()
+                else:
+                    obs = next_obs
+                if step % LOG_EVERY == 0 and log_sums:
+                    means = {k: log_sums[k] / log_counts[k] for k in log_sums}
+                    tb.scalars("agent", means, step)
+                    diagnostics_csv.writerows([step, k, f"{v:.6g}"] for k, v in means.items())
+                    log_sums.clear()
+                    log_counts.clear()
+                    progress.update(step, step / (time.perf_counter() - start))
+                if step % spec.eval_every == 0 or step == spec.steps:
+                    do_eval()
+        except _Stop as stop:
+            status, stop_reason = stop.status, stop.reason
+        except KeyboardInterrupt:
+            interrupts.finishing()
+            status = "interrupted"
+            # Keep what was learned: one more checkpoint at the step reached.
+            try:
+                checkpoint()
+            except OSError as exc:
+                if not is_disk_full(exc):
+                    raise
+                full = exc
+        except OSError as exc:
+            if not is_disk_full(exc):
+                raise
+            full = exc
+        finally:
+            # From here on a Ctrl-C (a second one, say) waits: the folder is completed first.
+            interrupts.finishing()
+            progress.close()
+            for close in (metrics_fh.close, episodes_fh.close, diagnostics_fh.close, tb.close,
+                          env.close, eval_env.close):
+                try:
+                    close()  # a close flushes what is buffered: the disk may be full by now
+                except OSError as exc:
+                    if not is_disk_full(exc):
+                        raise
+                    full = full or exc
+        if full is not None:
+            status = "disk full"
+            stop_reason = f"disk full at step {step:,}: {full.strerror or full}"
+        summary = _summary(spec, status, step, metrics, time.perf_counter() - start,
+                           stop_reason)
+        try:
+            _save_summary(spec, summary, metrics)
+            saved = True
+        except OSError as exc:
+            if not is_disk_full(exc):
+                raise
+            saved = False
+            if full is None:  # the run itself had room; its summary did not
+                full = exc
+                summary["status"] = status = "disk full"
+                summary["stop_reason"] = stop_reason = (f"disk full writing the summary: "
+                                                        f"{exc.strerror or exc}")
     finally:
-        if previous_sigterm is not None:
-            signal.signal(signal.SIGTERM, previous_sigterm)
-        progress.close()
-        metrics_fh.close()
-        episodes_fh.close()
-        diagnostics_fh.close()
-        tb.close()
-        env.close()
-        eval_env.close()
-
-    summary = _write_summary(spec, status, step, metrics, time.perf_counter() - start,
-                             stop_reason)
+        interrupts.restore()
+    if full is not None:
+        kept = (f"the checkpoint of step {checkpoint_step:,}" if checkpoint_step is not None
+                else "no checkpoint")
+        raise DiskFull(f"{stop_reason}; the run stopped, and {str(run_dir)!r} keeps what was "
+                       f"written: {kept}, " + ('summary.json (status "disk full")' if saved
+                                               else "no summary.json (no room left for it)"))
+    if interrupts.pending and status != "interrupted":
+        raise KeyboardInterrupt  # asked for while the folder was being completed; it is now
     return RunResult(spec, agent, status, step, metrics, summary)
 
 
-def _raise_interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
+class _Interrupts:
+    """SIGINT and SIGTERM (a scheduler's or ``timeout``'s stop) raise KeyboardInterrupt once,
+    while training; after that, and while the run folder is completed, further ones are only
+    noted, so that a second Ctrl-C cannot cut the last checkpoint, summary.json or the plot
+    short. Only the main thread may set signal handlers: elsewhere this does nothing."""
+
+    def __init__(self) -> None:
+        self.previous: dict[int, Any] = {}
+        self.deferring = False
+        self.pending = False
+
+    def install(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.previous[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        if self.deferring:
+            self.pending = True
+            return
+        self.deferring = True
+        raise KeyboardInterrupt
+
+    def finishing(self) -> None:
+        self.deferring = True
+
+    def restore(self) -> None:
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+        self.previous.clear()
 
 
-def _stop_on_sigterm():
-    """Treat SIGTERM (a scheduler's or ``timeout``'s stop) like Ctrl-C while training, so the
-    run folder is completed the same way; returns the handler to restore, or None when this
-    is not the main thread (only it may set signal handlers)."""
-    if threading.current_thread() is not threading.main_thread():
-        return None
-    return signal.signal(signal.SIGTERM, _raise_interrupt)
-
-
-def _write_summary(spec: RunSpec, status: str, steps_done: int,
-                   metrics: list[dict[str, float]], wall: float,
-                   stop_reason: str | None = None) -> dict[str, Any]:
-    from safedrl.reports import plot_learning_curves
-
+def _summary(spec: RunSpec, status: str, steps_done: int, metrics: list[dict[str, float]],
+             wall: float, stop_reason: str | None = None) -> dict[str, Any]:
     steps = [m["step"] for m in metrics]
     returns = [m["return_mean"] for m in metrics]
-    summary = {
+    return {
         "status": status, "stop_reason": stop_reason, "agent": spec.agent, "env": spec.env,
         "seed": spec.seed,
         "steps_done": steps_done, "steps_budget": spec.steps, "wall_s": round(wall, 3),
@@ -421,11 +555,20 @@ def _write_summary(spec: RunSpec, status: str, steps_done: int,
                                         if spec.threshold is not None else None),
         "final_eval": metrics[-1] if metrics else None,
     }
+
+
+def _save_summary(spec: RunSpec, summary: dict[str, Any],
+                  metrics: list[dict[str, float]]) -> None:
+    """summary.json (atomically: readers never see half of it), then the learning curve."""
+    from safedrl.reports import plot_learning_curves
+
     tmp = spec.run_dir / ".summary.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    os.replace(tmp, spec.run_dir / "summary.json")
+    try:
+        tmp.write_text(to_json(summary, indent=2) + "\n")
+        os.replace(tmp, spec.run_dir / "summary.json")
+    finally:
+        tmp.unlink(missing_ok=True)
     if metrics:
         plot_learning_curves({spec.agent: metrics}, spec.run_dir / "learning_curve.png",
                              title=f"{spec.agent} on {spec.env} (seed {spec.seed})",
                              threshold=spec.threshold)
-    return summary

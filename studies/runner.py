@@ -48,7 +48,7 @@ from optuna.trial import TrialState
 
 from controllers import make_controller
 from envs import make_env
-from safedrl.errors import UsageError
+from safedrl.errors import DiskFull, UsageError
 from safedrl.evaluation import evaluate
 from safedrl.seeding import single_thread_torch
 from safedrl.training import prepare_run, train
@@ -317,7 +317,18 @@ def work(study: optuna.Study, defn: StudyDef, runs_root: Path, progress: bool,
     from optuna.storages import fail_stale_trials
 
     name = study.study_name
-    objective = _objective(defn, name, runs_root, progress, artifacts)
+    trial_objective = _objective(defn, name, runs_root, progress, artifacts)
+    disk_full: list[DiskFull] = []
+
+    def objective(trial: optuna.Trial) -> float:
+        # Optuna fails a trial on any exception and goes on; a full disk must stop the worker
+        # instead, or every trial after it fails the same way.
+        try:
+            return trial_objective(trial)
+        except DiskFull as exc:
+            disk_full.append(exc)
+            raise
+
     ran = 0
     while True:
         states = _states(study)
@@ -325,6 +336,8 @@ def work(study: optuna.Study, defn: StudyDef, runs_root: Path, progress: bool,
             failed_before = _failed_here(study)
             try:
                 study.optimize(objective, n_trials=1, catch=(Exception,))
+                if disk_full:
+                    raise disk_full[0]
             except (optuna.exceptions.UpdateFinishedTrialError, ValueError) as exc:
                 # The trial was finished by another worker (taken for dead): go on.
                 _log(f"{label}a trial was ended elsewhere while it ran here: {exc}")
@@ -441,6 +454,9 @@ def _worker_main(defn: StudyDef, url: str, runs_root: str, heartbeat_s: float,
     except UsageError as exc:
         _log(f"{label}safedrl: error: {exc}")
         sys.exit(2)
+    except DiskFull as exc:
+        _log(f"{label}safedrl: error: {exc}")
+        sys.exit(1)
 
 
 def _stop_once() -> None:

@@ -113,7 +113,7 @@ BAD_INPUTS = [
      "topology needs at least one layer of positive width"),
     (["train", "ppo", "cartpole", "--steps", "10", "--set", "activation=bogus"],
      "activation 'bogus' unknown; allowed: relu"),
-    (["eval", "rule", "cartpole", "--seed", "-1"], "--seed must be >= 0"),
+    (["eval", "rule", "cartpole", "--seed", "-1"], "--seed must lie in [0, 4294967295], got -1"),
     (["eval", "dqm:x.pt", "cartpole"], "unknown agent 'dqm'"),
 ]
 

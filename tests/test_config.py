@@ -22,7 +22,10 @@ def test_topology_spellings(text):
 @pytest.mark.parametrize("key,value,needle", [
     ("batch_size", "lots", "expected int"),
     ("batch_size", "3.5", "expected int"),
-    ("lr", "fast", "expected float"),
+    ("lr", "fast", "expected a finite float"),
+    ("lr", "inf", "expected a finite float"),
+    ("lr", "nan", "expected a finite float"),
+    ("gamma", "-inf", "expected a finite float"),
     ("double_q", "maybe", "expected bool"),
     ("loss", "l1", "one of 'huber', 'mse'"),
     ("topology", "a,b", "tuple of integers"),

@@ -13,6 +13,7 @@ checkpoint plumbing and drives the agent through three calls:
 
 from __future__ import annotations
 
+import os
 from abc import ABC, abstractmethod
 from typing import Any, ClassVar
 
@@ -82,6 +83,32 @@ class Agent(ABC):
             "extra": self.extra_state(),
         }
 
+    @classmethod
+    def memory_bytes(cls, config: Any, observation_space: gym.Space,
+                     action_space: gym.Space) -> dict[str, int]:
+        """A rough upper bound on what the agent allocates for ``config`` on these spaces, by
+        the config field that sizes it: ``topology`` (the networks with their gradients, Adam's
+        moments and targets), ``buffer_size`` / ``n_steps`` (replay and rollout buffers) and
+        ``batch_size`` (one minibatch and its activations).
+
+        Checked before the agent is built, so that a size that cannot be allocated is one line
+        of error rather than a failed allocation halfway through building it.
+        """
+        obs_dim = int(np.prod(observation_space.shape or (1,)))
+        act_dim = (int(action_space.n) if isinstance(action_space, gym.spaces.Discrete)
+                   else int(np.prod(action_space.shape or (1,))))
+        widths = [obs_dim + act_dim, *map(int, getattr(config, "topology", ())),
+                  max(act_dim, 2)]
+        per_net = sum((a + 1) * b for a, b in zip(widths, widths[1:], strict=False))
+        transition = (2 * obs_dim + act_dim + 8) * 8  # observations, action, scalars; 8-byte
+        # Up to four networks of that size trained (actor, twin critics), each with a gradient
+        # and two Adam moments, plus their targets: 16 float32 copies bound every agent here.
+        return {"topology": 16 * per_net * 4,
+                "buffer_size": getattr(config, "buffer_size", 0) * transition,
+                "n_steps": getattr(config, "n_steps", 0) * transition,
+                "batch_size": getattr(config, "batch_size", 0) * (transition
+                                                                  + 3 * 4 * sum(widths))}
+
     def load_state_dict(self, state: dict[str, Any]) -> None:
         modules = self.modules()
         saved = state["modules"]
@@ -99,3 +126,52 @@ class Agent(ABC):
 def obs_tensor(obs: Any) -> torch.Tensor:
     """One observation as a float32 batch of one."""
     return torch.as_tensor(np.asarray(obs, dtype=np.float32)).unsqueeze(0)
+
+
+def available_memory() -> int | None:
+    """Bytes of memory this process may still allocate: Linux's MemAvailable, else the
+    physical memory, else None (not known here)."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+MEMORY_CAP = 1 << 40  # where the available memory cannot be read: 1 TiB
+
+
+def size_problem(cls: type[Agent], config: Any, observation_space: gym.Space,
+                 action_space: gym.Space) -> str | None:
+    """Why ``cls`` with ``config`` cannot be built here for lack of memory, or None."""
+    parts = cls.memory_bytes(config, observation_space, action_space)
+    need = sum(parts.values())
+    have = available_memory()
+    if need <= (have if have is not None else MEMORY_CAP):
+        return None
+    where = (f"the {_bytes(have)} available" if have is not None
+             else f"the {_bytes(MEMORY_CAP)} allowed")
+    largest = max(parts, key=parts.__getitem__)
+    return (f"{cls.name} with this config needs about {_bytes(need)} of memory, more than "
+            f"{where} ({_bytes(parts[largest])} for its {largest} of "
+            f"{_field(getattr(config, largest))}): lower {largest}")
+
+
+def _field(value: Any) -> str:
+    if isinstance(value, tuple):
+        return ",".join(map(str, value))
+    return f"{value:,}"
+
+
+def _bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n < 1024 or unit == "PiB":
+            return f"{n:,.0f} {unit}" if unit == "B" else f"{n:,.1f} {unit}"
+        n /= 1024
+    raise AssertionError  # the loop returns

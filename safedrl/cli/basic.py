@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 
 from safedrl.cli.common import (
+    check_episodes,
     check_epsilon,
     check_seed,
     count,
@@ -15,7 +15,6 @@ from safedrl.cli.common import (
     load_decider,
     overrides,
 )
-from safedrl.errors import UsageError
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -110,11 +109,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from envs import make_env
     from safedrl.evaluation import evaluate
-    from safedrl.reports import print_table
+    from safedrl.reports import print_table, to_json
     from safedrl.seeding import seed_everything, single_thread_torch
 
-    if args.episodes <= 0:
-        raise UsageError(f"--episodes must be positive, got {args.episodes}")
+    check_episodes(args.episodes)
     check_seed(args.seed)
     check_epsilon(args.epsilon)
     single_thread_torch()
@@ -126,7 +124,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     result.extra.update(extra)
     summary = result.summary(args.epsilon)
     if args.json:
-        print(json.dumps(summary))
+        print(to_json(summary))
     else:
         print_table([summary], title=f"{args.decider} on {args.env}, {args.episodes} episodes "
                     f"from seed {args.seed}")

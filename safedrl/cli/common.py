@@ -93,9 +93,18 @@ def deployed_env(env, decider, env_name: str):
                   make_controller)
 
 
-def check_seed(seed: int) -> None:
-    if seed < 0:
-        raise UsageError(f"--seed must be >= 0, got {seed}")
+def check_seed(seed: int, flag: str = "--seed") -> None:
+    from safedrl.training import check_seed as check
+
+    check(seed, flag)
+
+
+def check_episodes(episodes: int, flag: str = "--episodes") -> None:
+    from safedrl.training import check_episodes as check
+
+    if episodes <= 0:
+        raise UsageError(f"{flag} must be positive, got {episodes}")
+    check(episodes, flag)
 
 
 def check_epsilon(epsilon: float) -> None:

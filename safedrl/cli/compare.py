@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 from safedrl.cli.common import (
+    check_episodes,
     check_epsilon,
     check_seed,
     count,
@@ -20,6 +20,8 @@ from safedrl.cli.common import (
     split_sets,
 )
 from safedrl.errors import UsageError
+
+MAX_SEEDS = 1_000  # training seeds per agent: more is a typo, and a job list that never ends
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -84,23 +86,25 @@ def cmd_compare(args: argparse.Namespace) -> int:
         plot_comparison,
         plot_seed_curves,
         print_comparison,
+        to_json,
         write_comparison_csv,
     )
     from safedrl.seeding import single_thread_torch
-    from safedrl.training import build_config, prepare_run
+    from safedrl.training import MAX_STEPS, build_config, check_out_folder, prepare_run
 
     tokens = [t.strip() for t in args.deciders.split(",") if t.strip()]
     if not tokens:
         raise UsageError("--deciders is empty; give e.g. rule,dqn")
     if len(set(tokens)) != len(tokens):
         raise UsageError(f"--deciders names a decider twice: {args.deciders}")
-    if args.episodes <= 0:
-        raise UsageError(f"--episodes must be positive, got {args.episodes}")
-    if args.seeds < 1:
-        raise UsageError(f"--seeds must be a number of training seeds >= 1, got {args.seeds}")
+    check_episodes(args.episodes)
+    if not 1 <= args.seeds <= MAX_SEEDS:
+        raise UsageError(f"--seeds must be a number of training seeds in [1, {MAX_SEEDS}], "
+                         f"got {args.seeds}")
     if args.workers < 1:
         raise UsageError(f"--workers must be a number of processes >= 1, got {args.workers}")
     check_seed(args.seed)
+    check_seed(args.seed + args.seeds - 1, "--seed + --seeds - 1 (the last training seed)")
     check_epsilon(args.epsilon)
     env_id = resolve_env_id(args.env)
     kinds = {t: decider_kind(t) for t in tokens}
@@ -108,6 +112,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if to_train and (args.train_steps is None or args.train_steps <= 0):
         raise UsageError(f"--train-steps must be a positive budget to train "
                          f"{', '.join(to_train)}")
+    if to_train and args.train_steps > MAX_STEPS:
+        raise UsageError(f"--train-steps must be at most {MAX_STEPS:,} env steps, got "
+                         f"{args.train_steps:.3g}")
     presets: dict[str, str] = {}
     for item in args.preset:
         agent, sep, name = item.partition("=")
@@ -120,9 +127,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         build_config(agent, sets[agent], presets.get(agent))  # fail before any work
     out = Path(args.out) if args.out else (Path("runs") / alias_of(env_id) / "compare"
                                            / time.strftime("%Y%m%d-%H%M%S"))
-    if out.exists() and any(out.iterdir()):
-        raise UsageError(f"comparison folder {str(out)!r} already exists and is not empty; "
-                         "choose another --out")
+    check_out_folder(out, "comparison folder")
     train_seeds = [args.seed + i for i in range(args.seeds)]
     parallel = args.workers > 1 and len(to_train) * len(train_seeds) > 1
     jobs: list[TrainJob] = []
@@ -194,7 +199,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     notes = _notes(args, parallel)
     (out / "compare.md").write_text(f"# {title}\n\n" + comparison_markdown(summaries)
                                     + "".join(f"\n{n}\n" for n in notes))
-    (out / "compare.json").write_text(json.dumps(summaries, indent=2) + "\n")
+    (out / "compare.json").write_text(to_json(summaries, indent=2) + "\n")
     plot_comparison(summaries, out / "compare.png", title=title)
     saved = ["compare.csv", "compare.md", "compare.json", "compare.png"]
     # The band is over the seeds that finished: one that diverged would cut it short.
@@ -213,7 +218,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         saved.append("curves.png")
     if args.json:
         for s in summaries:
-            print(json.dumps(s))
+            print(to_json(s))
     else:
         print_comparison(summaries, title=title)
         for n in notes:

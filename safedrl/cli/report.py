@@ -6,6 +6,9 @@ import argparse
 from pathlib import Path
 
 from safedrl.cli.common import check_epsilon, check_seed, count
+from safedrl.errors import UsageError
+
+MAX_BOOTSTRAP = 10**7  # resamples: more only takes longer, and their indices memory
 
 
 def _names(text: str) -> list[str]:
@@ -51,11 +54,17 @@ def cmd_report(args: argparse.Namespace) -> int:
         table2_markdown,
         write_report,
     )
+    from safedrl.training import check_out_folder
 
     check_epsilon(args.epsilon)
     check_seed(args.seed)
+    if not 1 <= args.bootstrap <= MAX_BOOTSTRAP:
+        raise UsageError(f"--bootstrap must lie in [1, {MAX_BOOTSTRAP:,}], got "
+                         f"{args.bootstrap:,}")
     labels = _env_labels()
     scan = scan_runs(args.runs_dir, labels)
+    out = Path(args.out) if args.out else Path(args.runs_dir) / "report"
+    check_out_folder(out, "report folder", must_be_empty=False)  # it is rewritten
     envs = [labels.get(e, e) for e in args.envs] if args.envs else None
     report = build_report(scan, args.epsilon, args.bootstrap, args.seed, args.agents, envs)
     own = set(labels.values())
@@ -64,7 +73,6 @@ def cmd_report(args: argparse.Namespace) -> int:
         report.notes.append(f"{', '.join(foreign)}: not one of safedrl's envs; unless it reports "
                             "info['cost'] itself it has no danger set, and its Table 2 cells "
                             "cannot show a violation")
-    out = Path(args.out) if args.out else Path(args.runs_dir) / "report"
     paths = write_report(report, out)
     print(table1_markdown(report))
     print(table2_markdown(report))

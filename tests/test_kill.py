@@ -1,0 +1,108 @@
+"""What needs a real process: kill -9 and a double Ctrl-C during a run, and a standard output
+that is full or closed (issue 11)."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+CLI = [sys.executable, "-m", "safedrl.cli"]
+# A long run that evaluates (and so flushes and checkpoints) every 1,000 steps: the kill lands
+# long before its end.
+LONG_RUN = ["train", "ppo", "cartpole", "--steps", "100000", "--set", "n_steps=256",
+            "--eval-every", "1000", "--eval-episodes", "1", "--quiet", "--no-tensorboard"]
+
+
+def _start(run: Path) -> subprocess.Popen:
+    return subprocess.Popen([*CLI, *LONG_RUN, "--out", str(run)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_an_evaluation(proc: subprocess.Popen, run: Path, timeout: float = 60.0) -> None:
+    metrics = run / "metrics.csv"
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        # An evaluation writes its metrics row, then its checkpoint: wait for both.
+        if (metrics.is_file() and len(metrics.read_text().splitlines()) >= 2
+                and (run / "checkpoint.pt").is_file()):
+            return
+        if proc.poll() is not None:
+            pytest.fail(f"the run ended early: {proc.communicate()}")
+        time.sleep(0.05)
+    proc.kill()
+    pytest.fail("no evaluation within the timeout")
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_kill_9_loses_no_row_before_the_last_evaluation(tmp_path):
+    run = tmp_path / "run"
+    proc = _start(run)
+    try:
+        _wait_for_an_evaluation(proc, run)
+    finally:
+        proc.kill()  # SIGKILL: no handler runs, nothing is flushed on the way out
+        proc.communicate()
+    assert proc.returncode == -signal.SIGKILL
+    evaluated = int(_rows(run / "metrics.csv")[0]["step"])
+    episodes = _rows(run / "episodes.csv")
+    diagnostics = _rows(run / "diagnostics.csv")
+    # Every episode and diagnostic up to the evaluation made it to the disk.
+    assert episodes and int(episodes[-1]["step"]) <= evaluated
+    assert sum(int(r["length"]) for r in episodes) > evaluated - 500  # none missing
+    assert diagnostics and {int(r["step"]) for r in diagnostics} >= {evaluated}
+    from safedrl.checkpoint import load_checkpoint
+
+    assert load_checkpoint(run / "checkpoint.pt")["steps"] >= evaluated
+
+
+def test_a_second_ctrl_c_does_not_cut_the_run_folder_short(tmp_path):
+    run = tmp_path / "run"
+    proc = _start(run)
+    try:
+        _wait_for_an_evaluation(proc, run)
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.1)  # while the last checkpoint, summary.json and the plot are written
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+    assert (run / "learning_curve.png").stat().st_size > 0
+    assert "interrupted:" in out
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+@pytest.mark.parametrize("argv", [["list"],
+                                  ["eval", "rule", "cartpole", "--episodes", "1", "--json"]])
+def test_a_full_standard_output_is_one_line_and_exit_2(tmp_path, argv):
+    with open("/dev/full", "w") as full:
+        proc = subprocess.run([*CLI, *argv], stdout=full, stderr=subprocess.PIPE, text=True,
+                              cwd=tmp_path)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "safedrl: error: cannot write to standard output: No space left on device"]
+
+
+def test_a_reader_that_left_is_no_error(tmp_path):
+    # `safedrl list | head`: the pipe's reader is gone before the command writes.
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        proc = subprocess.run([*CLI, "list"], stdout=write, stderr=subprocess.PIPE, text=True,
+                              cwd=tmp_path)
+    finally:
+        os.close(write)
+    assert proc.returncode == 0 and proc.stderr == ""
