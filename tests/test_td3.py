@@ -218,8 +218,9 @@ def test_checkpoint_round_trip(tmp_path):
 def test_td3_learns_pendulum(tmp_path):
     # The report's lr 3e-4 and tau 0.01 and every other default, but layers 64-64 instead of
     # 256-256-128: a sixteenth of the compute per update, so 10,000 steps (one update each)
-    # fit in about half a minute on one core. Seed 0 is at about -150 from 8,000 steps on
-    # (seeds 1 and 2 too); random play scores about -1,200.
+    # fit in about half a minute on one core. Random play scores about -1,200; seeds 0–2
+    # ended at -145 to -151 under two kernel paths (benchmarks/learning_spread.py), so one
+    # seed against -400 has a wide margin on any machine.
     steps = 10_000
     spec = prepare_run("td3", "Pendulum-v1", steps, seed=0, overrides={"topology": "64,64"},
                        out=tmp_path / "run", eval_every=2_500, eval_episodes=10,

@@ -215,18 +215,18 @@ def test_an_accepted_step_keeps_the_kl_and_improves_the_surrogate():
 
 # -- the agent in the training loop ---------------------------------------------------------------
 
-def test_trpo_reaches_195_on_cartpole(tmp_path):
-    # The defaults (sb3-contrib's, rollouts of 2,048 steps) need no tuning: with seed 0 the
-    # greedy return holds 195 from the fourth evaluation on (8,192 steps: 382, then 401 at the
-    # last), with a wide margin; five rollouts take a few seconds.
-    spec = prepare_run("trpo", "cartpole", 10_240, 0, out=tmp_path / "run", eval_every=2_048,
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_trpo_reaches_195_on_cartpole(tmp_path, seed):
+    # The defaults (sb3-contrib's, rollouts of 2,048 steps) need no tuning: seeds 0–2 held 195
+    # from 8,192, 4,096 and 6,144 steps on all three kernel paths measured
+    # (benchmarks/learning_spread.py); six rollouts leave one more to spare.
+    spec = prepare_run("trpo", "cartpole", 12_288, seed, out=tmp_path / "run", eval_every=2_048,
                        eval_episodes=10, progress=False, tensorboard=False, env_maker=make_env)
     result = train(spec)
     returns = [m["return_mean"] for m in result.metrics]
     steps_to = interactions_to_convergence([m["step"] for m in result.metrics], returns, 195.0)
-    assert steps_to is not None, f"trpo never held 195: eval returns {returns}"
-    assert steps_to <= 10_240
-    assert result.agent.updates == 5
+    assert steps_to is not None, f"trpo seed {seed} never held 195: eval returns {returns}"
+    assert result.agent.updates == 6
 
 
 def test_update_logs_what_the_issue_asks_for():
