@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import tempfile
@@ -23,10 +24,14 @@ def save_checkpoint(path: str | Path, *, agent: str, env: str, config: dict[str,
     payload = {"format": FORMAT, "agent": agent, "env": env,
                "config": json.dumps(config, allow_nan=False),
                "steps": int(steps), "state": state}
+    # Serialised in memory first: torch.save turns a failed write into a RuntimeError with no
+    # errno, and a full disk must reach the caller as the OSError (ENOSPC) it is.
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
     fd, tmp = tempfile.mkstemp(prefix=".ckpt-", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
-            torch.save(payload, fh)
+            fh.write(buffer.getbuffer())
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)

@@ -25,19 +25,35 @@ MAX_POINTS = 1024  # beyond this many corner points, each parameter is checked o
 
 
 def check_runnable(defn: StudyDef) -> None:
-    """A UsageError naming what cannot run: a point of the space, or the agent on the env."""
+    """A UsageError naming what cannot run: a point of the space, or the agent on the env.
+
+    A grid runs every point, so each must build. A sampler draws points, so a combination
+    that fails (``batch_size`` above a drawn ``n_steps``) is only refused when a value of the
+    space builds with none of the others' corners: no draw with it could ever run."""
     base = build_config(defn.agent, defn.fixed)
     what = f"{defn.agent} config"
     shields = {shield_name(base)}
+    works: set[tuple[str, str]] = set()
+    failed: list[tuple[dict[str, Any], UsageError]] = []
     for point in _points(defn.space):
         try:
             config = apply_overrides(base, point, what)
         except UsageError as exc:
-            at = ", ".join(f"{k} = {v!r}" for k, v in point.items())
-            raise UsageError(f"study file {str(defn.path)!r}: at {at} in the search space: "
-                             f"{exc}") from None
+            if defn.sampler == "grid":
+                raise _at(defn, point, exc) from None
+            failed.append((point, exc))
+            continue
+        works |= {(k, repr(v)) for k, v in point.items()}
         shields.add(shield_name(config))
+    for point, exc in failed:
+        if any((k, repr(v)) not in works for k, v in point.items()) or not point:
+            raise _at(defn, point, exc)
     _check_env(defn, shields - {""})
+
+
+def _at(defn: StudyDef, point: dict[str, Any], exc: UsageError) -> UsageError:
+    at = ", ".join(f"{k} = {v!r}" for k, v in point.items())
+    return UsageError(f"study file {str(defn.path)!r}: at {at} in the search space: {exc}")
 
 
 def _corners(p: Param) -> list[Any]:

@@ -48,7 +48,7 @@ from optuna.trial import TrialState
 
 from controllers import make_controller
 from envs import make_env
-from safedrl.errors import DiskFull, UsageError
+from safedrl.errors import DiskFull, UsageError, is_disk_full
 from safedrl.evaluation import evaluate
 from safedrl.seeding import single_thread_torch
 from safedrl.training import prepare_run, train
@@ -327,6 +327,12 @@ def work(study: optuna.Study, defn: StudyDef, runs_root: Path, progress: bool,
             return trial_objective(trial)
         except DiskFull as exc:
             disk_full.append(exc)
+            raise
+        except OSError as exc:  # a write outside the run's own handling (config, artifacts)
+            if is_disk_full(exc):
+                where = f" writing {exc.filename!r}" if exc.filename else ""
+                disk_full.append(DiskFull(f"disk full{where}: {exc.strerror}; the study "
+                                          "stopped, what was written is kept"))
             raise
 
     ran = 0

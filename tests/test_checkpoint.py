@@ -70,3 +70,27 @@ def test_checkpoint_of_another_env_does_not_fit(tmp_path):
     other = make_env("Acrobot-v1")
     with pytest.raises(UsageError, match="does not fit this env"):
         load_agent(tmp_path / "c.pt", other.observation_space, other.action_space)
+
+
+def test_a_full_disk_reaches_the_caller_as_enospc(tmp_path, monkeypatch):
+    # torch.save turns a failed write into a RuntimeError without errno; the checkpoint is
+    # serialised first, so the OSError of the write itself is what the caller sees.
+    import errno
+    import io
+
+    import safedrl.checkpoint as checkpoint
+
+    class FullFile(io.BytesIO):
+        def write(self, data):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    def fdopen(fd, mode="r", *args, **kwargs):
+        checkpoint.os.close(fd)
+        return FullFile()
+
+    monkeypatch.setattr(checkpoint.os, "fdopen", fdopen)
+    with pytest.raises(OSError) as caught:
+        save_checkpoint(tmp_path / "c.pt", agent="dqn", env="CartPole-v1", config={},
+                        state={"w": torch.zeros(3)}, steps=1)
+    assert caught.value.errno == errno.ENOSPC
+    assert not list(tmp_path.iterdir())  # the temporary file is gone too

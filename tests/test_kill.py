@@ -106,3 +106,39 @@ def test_a_reader_that_left_is_no_error(tmp_path):
     finally:
         os.close(write)
     assert proc.returncode == 0 and proc.stderr == ""
+
+
+def test_a_closed_standard_output_is_no_error(tmp_path):
+    # `safedrl list >&-`: Python starts with sys.stdout None; what would print goes nowhere.
+    proc = subprocess.run([*CLI, "list"], stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                          preexec_fn=lambda: os.close(1))
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+
+
+def _small_disk_run(tmp_path: Path, size: str) -> subprocess.CompletedProcess | None:
+    """Train on a tmpfs of ``size`` in a private mount namespace; None where that is not
+    allowed (not root, no unshare)."""
+    disk = tmp_path / "small"
+    disk.mkdir()
+    train = " ".join([*CLI, "train", "dqn", "cartpole", "--steps", "400", "--quiet",
+                      "--no-tensorboard", "--out", str(disk / "run")])
+    probe = subprocess.run(["unshare", "-m", "sh", "-c", f"mount -t tmpfs tmpfs {disk}"],
+                           capture_output=True)
+    if probe.returncode != 0:
+        return None
+    return subprocess.run(["unshare", "-m", "sh", "-c",
+                           f"mount -t tmpfs -o size={size} tmpfs {disk} && {train}; "
+                           f"rc=$?; ls {disk}/run; exit $rc"],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_a_really_full_disk_is_one_line_and_exit_1(tmp_path):
+    # A real full disk, not a mocked one: torch.save hides ENOSPC in a RuntimeError unless the
+    # checkpoint is serialised before it is written.
+    proc = _small_disk_run(tmp_path, "300k")
+    if proc is None:
+        pytest.skip("needs root and unshare to mount a small tmpfs")
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("safedrl: error: disk full"), \
+        proc.stderr

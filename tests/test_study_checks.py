@@ -72,6 +72,16 @@ CASES = {
         {"sampler": "grid"},
         "at n_steps = 64, batch_size = 128 in the search space: bad ppo config: batch_size "
         "must lie in [1, n_steps]"),
+    "a value that builds with no other corner": (
+        "[space.n_steps]\nvalues = [64, 128]\n[space.batch_size]\nvalues = [256, 512]\n", {},
+        "batch_size must lie in [1, n_steps]"),
+    "steps past the cap": (LR, {"head": HEAD.format(agent="ppo", env="cartpole",
+                                                     sampler="grid", trials="").replace(
+        "steps = 200", "steps = 10000000000000")}, "[study] steps must be at most"),
+    "certify episodes past the cap": (LR, {"head": HEAD.format(
+        agent="ppo", env="cartpole", sampler="grid", trials="").replace(
+        "certify_episodes = 3", "certify_episodes = 2000000")},
+        "[study] certify_episodes must be at most 1,000,000"),
     "a table as a value": ("[space.lr]\nvalues = [{a = 1}]\n", {},
                            "[space.lr] values must be numbers, strings, booleans or lists"),
     "a table in fixed": ("[fixed]\nlr = {a = 1}\n" + LR, {},
@@ -114,3 +124,11 @@ def test_a_heartbeat_that_is_not_positive_seconds_is_refused(in_tmp, capsys, val
     err = capsys.readouterr().err
     assert err.strip() == f"safedrl: error: --heartbeat must be positive seconds, got {float(value)}"
     assert sorted(p.name for p in in_tmp.iterdir()) == ["bad.toml"]
+
+
+def test_a_sampled_space_with_some_bad_combinations_is_accepted(tmp_path):
+    # A sampler draws points: batch_size 256 only fails with a small drawn n_steps, so the
+    # space can run (a draw that cannot fails as its trial); a grid would run the bad point.
+    body = "[space.n_steps]\nlow = 128\nhigh = 2048\n[space.batch_size]\nvalues = [64, 256]\n"
+    assert [p.name for p in load_study(_study(tmp_path, body, sampler="tpe")).space] == [
+        "n_steps", "batch_size"]

@@ -92,6 +92,8 @@ def _pin_kernels() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     stdout = sys.stdout
+    if stdout is None:  # started with stdout closed (`>&-`): what would be printed goes nowhere
+        stdout = open(os.devnull, "w")  # noqa: SIM115 - lives as long as the process
     sys.stdout = _CheckedStdout(stdout)  # type: ignore[assignment]
     try:
         args = build_parser().parse_args(argv)
