@@ -193,6 +193,7 @@ def _objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, artif
             offset = index * defn.steps
 
             def report(row: dict[str, float], offset: int = offset) -> str | None:
+                _DEFERRED_STOP.check()  # a worker's stop that a finalizer swallowed
                 step = offset + int(row["step"])
                 try:
                     if math.isfinite(row["return_mean"]):
@@ -323,6 +324,9 @@ def work(study: optuna.Study, defn: StudyDef, runs_root: Path, progress: bool,
     def objective(trial: optuna.Trial) -> float:
         # Optuna fails a trial on any exception and goes on; a full disk must stop the worker
         # instead, or every trial after it fails the same way.
+        # Named before the held stop comes: the trial is this worker's from its first line.
+        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+        _DEFERRED_STOP.release()
         try:
             return trial_objective(trial)
         except DiskFull as exc:
@@ -334,20 +338,28 @@ def work(study: optuna.Study, defn: StudyDef, runs_root: Path, progress: bool,
                 disk_full.append(DiskFull(f"disk full{where}: {exc.strerror}; the study "
                                           "stopped, what was written is kept"))
             raise
+        finally:
+            _DEFERRED_STOP.hold()  # while Optuna records the result
 
     ran = 0
     while True:
+        _DEFERRED_STOP.check()
         states = _states(study)
         if states.get(TrialState.WAITING):
             failed_before = _failed_here(study)
             try:
-                study.optimize(objective, n_trials=1, catch=(Exception,))
+                _DEFERRED_STOP.hold()
+                try:
+                    study.optimize(objective, n_trials=1, catch=(Exception,))
+                except (optuna.exceptions.UpdateFinishedTrialError, ValueError) as exc:
+                    # The trial was finished by another worker (taken for dead): go on.
+                    _log(f"{label}a trial was ended elsewhere while it ran here: {exc}")
+                _DEFERRED_STOP.release()  # a stop held back meanwhile stops here
                 if disk_full:
                     raise disk_full[0]
-            except (optuna.exceptions.UpdateFinishedTrialError, ValueError) as exc:
-                # The trial was finished by another worker (taken for dead): go on.
-                _log(f"{label}a trial was ended elsewhere while it ran here: {exc}")
             except KeyboardInterrupt:
+                _DEFERRED_STOP.clear()
+                _fail_left_running(study)
                 _log(f"{label}{_stopped(study, failed_before)}")
                 raise Stopped from None
             ran += 1
@@ -376,6 +388,17 @@ def _mine(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
     return [t for t in study.get_trials(deepcopy=False)
             if t.state != TrialState.WAITING and t.user_attrs.get("worker", "").endswith(
                 f":{os.getpid()}")]
+
+
+def _fail_left_running(study: optuna.Study) -> None:
+    """Mark failed what this worker leaves RUNNING (Optuna fails the trial whose objective
+    was stopped; this is for anything else, so that the next command queues it again)."""
+    with contextlib.suppress(Exception):  # the storage is gone too: nothing more to do
+        me = f":{os.getpid()}"
+        for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+            if t.user_attrs.get("worker", "").endswith(me):
+                with contextlib.suppress(Exception):  # finished meanwhile
+                    study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
 
 
 def _failed_here(study: optuna.Study) -> dict[int, dict[str, Any]]:
@@ -465,6 +488,41 @@ def _worker_main(defn: StudyDef, url: str, runs_root: str, heartbeat_s: float,
         sys.exit(1)
 
 
+class _DeferredStop:
+    """A worker's stop, held back while Optuna takes a trial or records one: a KeyboardInterrupt
+    there (after the trial is RUNNING, before or after the objective) would leave it RUNNING
+    for good. And remembered: one raised inside a finalizer (a garbage-collection callback)
+    is swallowed by Python, so the next safe point (an evaluation, the next trial) raises it
+    again."""
+
+    def __init__(self) -> None:
+        self.holding = False
+        self.requested = False
+
+    def stop(self) -> None:
+        self.requested = True
+        if not self.holding:
+            raise KeyboardInterrupt
+
+    def hold(self) -> None:
+        self.holding = True
+
+    def release(self) -> None:
+        """Stop now if a stop came while held."""
+        self.holding = False
+        self.check()
+
+    def check(self) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+
+    def clear(self) -> None:
+        self.holding = self.requested = False
+
+
+_DEFERRED_STOP = _DeferredStop()
+
+
 def _stop_once() -> None:
     """The first SIGINT or SIGTERM stops this worker as at Ctrl-C (its trial is marked failed,
     its run folder completed); later ones, from the parent, its death watch or the terminal,
@@ -472,7 +530,7 @@ def _stop_once() -> None:
     def stop(signum, frame) -> None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        raise KeyboardInterrupt
+        _DEFERRED_STOP.stop()
 
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
@@ -585,12 +643,16 @@ def _run_workers(defn: StudyDef, url: str, runs_root: str | Path, heartbeat_s: f
                     p.join(timeout=max(0.0, deadline - time.monotonic()))
         except KeyboardInterrupt:  # a second Ctrl-C: stop waiting
             pass
+        killed = []
         for i, p in enumerate(procs):
             if p.pid is not None and p.is_alive():
                 p.kill()
                 p.join(timeout=5)
+                killed.append(p.pid)
                 _log(f"worker {i} (pid {p.pid}) did not stop: killed; its trial is run again "
                      "by running the same command again")
+        if killed:
+            _fail_trials_of(defn, url, heartbeat_s, killed)
         raise
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -599,6 +661,18 @@ def _run_workers(defn: StudyDef, url: str, runs_root: str | Path, heartbeat_s: f
             how = f"signal {-p.exitcode}" if p.exitcode < 0 else f"exit status {p.exitcode}"
             _log(f"worker {i} (pid {p.pid}) ended with {how}; its trial is run again by a "
                  "worker still alive, or by running the same command again")
+
+
+def _fail_trials_of(defn: StudyDef, url: str, heartbeat_s: float, pids: list[int]) -> None:
+    """A killed worker cannot mark its trial failed: do it here, so that it is queued again."""
+    with contextlib.suppress(Exception):  # the storage is gone too: a later heartbeat check fails it
+        study = optuna.load_study(study_name=study_name(defn),
+                                  storage=open_storage(url, heartbeat_s))
+        ends = tuple(f":{pid}" for pid in pids)
+        for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+            if t.user_attrs.get("worker", "").endswith(ends):
+                with contextlib.suppress(Exception):
+                    study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
 
 
 def _ask_to_stop(procs: list[multiprocessing.process.BaseProcess]) -> None:
