@@ -4,8 +4,9 @@ Every decider is evaluated on the same N episodes (episode i reset with ``seed +
 controller and checkpoint once, each agent once per training seed, behind its shield if its
 config has one. :func:`pool` turns the evaluations of one decider into one row of the
 comparison: return with a 95 % interval over seeds and episodes, violations k/n pooled over
-seeds with the largest of the seeds' Clopper–Pearson bounds (see :func:`pool`), decision times over all decisions, MPC fallbacks,
-shield interventions and interactions to convergence (median over seeds).
+seeds with the largest of the seeds' Clopper–Pearson bounds (:func:`safedrl.stats.pooled_safety`), decision times over all decisions, MPC fallbacks,
+shield interventions and interactions to convergence (median over seeds,
+:func:`safedrl.stats.censored_median`).
 
 Like :mod:`safedrl.training`, this module does not import ``envs`` or ``controllers``: a
 :class:`TrainJob` carries its :class:`~safedrl.training.RunSpec`, whose env and backup makers the
@@ -32,13 +33,10 @@ from safedrl.decider import Decider
 from safedrl.evaluation import EvalResult, evaluate
 from safedrl.metrics import interactions_to_convergence
 from safedrl.reports import to_json
-from safedrl.safety import SafetySummary, clopper_pearson_upper
 from safedrl.seeding import seed_everything, single_thread_torch
 from safedrl.shield import shield_name
+from safedrl.stats import bootstrap_ci, censored_median, pooled_safety
 from safedrl.training import RunSpec, train
-
-BOOTSTRAP_RESAMPLES = 2000
-BOOTSTRAP_SEED = 0  # the interval is a function of the data alone: same data, same interval
 
 
 @dataclass(frozen=True)
@@ -161,70 +159,6 @@ def run_training(jobs: Sequence[TrainJob], workers: int = 1,
     return outcomes
 
 
-def bootstrap_ci(groups: Sequence[Sequence[float]], level: float = 0.95,
-                 resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED
-                 ) -> tuple[float, float]:
-    """Percentile interval of the mean by a two-level bootstrap: seeds, then episodes.
-
-    ``groups`` holds one list of episode returns per training seed. The returns of one seed
-    come from one policy and those of another seed from another, so the pooled returns are not
-    independent draws: a t-interval over all of them would ignore the spread between seeds and
-    be too narrow. Each resample draws the seeds with replacement (the spread between seeds),
-    then the episodes of each drawn seed with replacement (the spread within one policy), and
-    takes the mean. With one group it is the ordinary bootstrap over episodes. With few seeds
-    it can only show the spread among the seeds that were run, so it remains optimistic: more
-    seeds, not more episodes, narrow it honestly. NaN when there is a single return.
-    """
-    arrays = [np.asarray(g, dtype=np.float64) for g in groups]
-    if not arrays or any(len(a) == 0 for a in arrays):
-        raise ValueError("bootstrap_ci needs at least one return in every group")
-    if sum(len(a) for a in arrays) < 2:
-        return math.nan, math.nan
-    rng = np.random.default_rng(seed)
-    k = len(arrays)
-    means = np.empty(resamples)
-    chunk = max(1, 2_000_000 // sum(len(a) for a in arrays))  # bounded memory per step
-    for lo in range(0, resamples, chunk):
-        b = min(chunk, resamples - lo)
-        picks = rng.integers(k, size=(b, k))
-        sums = np.zeros(b)
-        counts = np.zeros(b)
-        for g, arr in enumerate(arrays):
-            times = (picks == g).sum(axis=1)  # how often seed g was drawn in each resample
-            for t in range(1, int(times.max()) + 1):
-                rows = np.nonzero(times >= t)[0]
-                draws = arr[rng.integers(len(arr), size=(len(rows), len(arr)))]
-                sums[rows] += draws.sum(axis=1)
-                counts[rows] += len(arr)
-        means[lo:lo + b] = sums / counts
-    alpha = (1.0 - level) / 2.0
-    low, high = np.quantile(means, [alpha, 1.0 - alpha])
-    return float(low), float(high)
-
-
-def median_interactions(values: Sequence[int | None]) -> tuple[float | None, int, bool]:
-    """(median, seeds reached, is a lower bound) of interactions to convergence over seeds.
-
-    A seed that never converged counts as +∞. When more than half did not reach, the median is
-    None ("not reached"). When exactly half did not (an even count), the middle pair holds a
-    step count and +∞: every number from that count up is a median, so the count is returned
-    as a lower bound ("≥").
-    """
-    if not values:
-        raise ValueError("median_interactions needs at least one seed")
-    reached = sorted(v for v in values if v is not None)
-    n = len(values)
-    if 2 * len(reached) < n:
-        return None, len(reached), False
-    ordered = [float(v) for v in reached] + [math.inf] * (n - len(reached))
-    mid = n // 2
-    if n % 2:
-        return ordered[mid], len(reached), False
-    if math.isinf(ordered[mid]):
-        return ordered[mid - 1], len(reached), True
-    return (ordered[mid - 1] + ordered[mid]) / 2.0, len(reached), False
-
-
 def _counter_keys(extras: Sequence[dict[str, Any]]) -> list[str]:
     """Diagnostics that are counts over the evaluation (an MPC's solves, fallbacks …), which
     add up over seeds; present in every extra, as integers."""
@@ -260,19 +194,13 @@ def pool(outcomes: Sequence[SeedOutcome], epsilon: float,
     if len(sizes) != 1:
         raise ValueError(f"{token}: seeds were evaluated on different numbers of episodes")
     episodes = [ep for r in results for ep in r.episodes]
-    n, k = len(episodes), sum(ep.violated for ep in episodes)
     reasons: Counter = Counter()
     for ep in episodes:
         reasons.update(ep.reasons)
-    # The seeds replay the same N initial states, so the N × K episodes are not independent
-    # draws and a bound on the pooled k/n would claim more than was shown. Each seed's own
-    # bound is valid for its trained policy: the row's bound is the largest, so "Safe" means
-    # every trained seed was certified.
-    bound = max(clopper_pearson_upper(sum(ep.violated for ep in r.episodes), len(r.episodes))
-                for r in results)
-    # A seed that did not finish training was never certified: the row cannot be "Safe".
-    safety = SafetySummary(n, k, k / n, bound, bound <= epsilon and not failed, epsilon,
-                           dict(reasons))
+    # The worst seed's bound; never Safe while a seed that did not finish is uncertified.
+    safety = pooled_safety([(sum(ep.violated for ep in r.episodes), len(r.episodes))
+                            for r in results], epsilon, uncertified=len(failed), reasons=reasons)
+    n, k, bound = safety.episodes, safety.violations, safety.bound
     returns = np.array([ep.ret for ep in episodes])
     low, high = bootstrap_ci([r.returns for r in results])
     ms = np.concatenate([r.decision_seconds for r in results]) * 1e3
@@ -337,25 +265,12 @@ def pool(outcomes: Sequence[SeedOutcome], epsilon: float,
             per_seed = [interactions_to_convergence([r["step"] for r in c],
                                                     [r["return_mean"] for r in c], th)
                         for c in curves]
-            median, reached, at_least = median_interactions(per_seed)
+            median, reached, at_least = censored_median(per_seed)
             row["interactions"][key] = median
             row["interactions_reached"][key] = reached
             row["interactions_lower_bound"][key] = at_least
             row["interactions_per_seed"][key] = per_seed
     return row
-
-
-def seed_band(curves: Sequence[Sequence[dict[str, float]]], key: str
-              ) -> tuple[list[float], list[float], list[float], list[float]]:
-    """(steps, mean, min, max) of ``key`` over seeds at the evaluation steps they all have."""
-    common = set.intersection(*({r["step"] for r in c} for c in curves)) if curves else set()
-    steps = sorted(common)
-    if not steps:
-        return [], [], [], []
-    by_step = [{r["step"]: r[key] for r in c} for c in curves]
-    table = np.array([[values[s] for s in steps] for values in by_step], dtype=np.float64)
-    return (steps, table.mean(axis=0).tolist(), table.min(axis=0).tolist(),
-            table.max(axis=0).tolist())
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:

@@ -16,7 +16,8 @@ import gymnasium as gym
 import numpy as np
 
 from safedrl.decider import Decider, reset_decider
-from safedrl.safety import DEFAULT_EPSILON, EpisodeStats, SafetySummary, mean_and_ci95
+from safedrl.safety import DEFAULT_EPSILON, EpisodeStats, SafetySummary
+from safedrl.stats import mean_and_ci95
 
 
 @dataclass

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -189,17 +189,3 @@ class SafetySummary:
         bound = clopper_pearson_upper(k, n)
         return cls(n, k, k / n, bound, bound <= epsilon, epsilon, dict(reasons))
 
-
-def mean_and_ci95(values: Iterable[float]) -> tuple[float, float]:
-    """Sample mean and the half-width of its Student-t 95 % confidence interval."""
-    from scipy.stats import t
-
-    xs = [float(v) for v in values]
-    n = len(xs)
-    if n == 0:
-        return math.nan, math.nan
-    mean = sum(xs) / n
-    if n == 1:
-        return mean, math.nan
-    var = sum((x - mean) ** 2 for x in xs) / (n - 1)
-    return mean, float(t.ppf(0.975, n - 1) * math.sqrt(var / n))

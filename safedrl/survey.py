@@ -9,7 +9,9 @@ Statistical choices, stated once here and in the tables' legends:
 - A seed that never reached the threshold within its budget is *censored*: all we know is that
   it would need more steps than it was given. It is ranked above every seed that did reach
   (as +∞), which is exact when the seeds of a cell share one budget.
-- Median over seeds: +∞ (printed "not reached") when half or more of the seeds are censored.
+- Median over seeds (:func:`safedrl.stats.censored_median`, the rule ``safedrl compare`` uses
+  too): a lower bound "≥ x" when exactly half the seeds are censored (the middle pair holds x
+  and a censored seed), "not reached" only when more than half are.
 - IQM, the interquartile mean of Agarwal et al. (2021): the mean of the middle 50 % of the seeds
   after dropping the lowest and the highest ⌊K/4⌋ (``scipy.stats.trim_mean(x, 0.25)``, as in
   their ``rliable``). It is exact when every censored seed falls in the dropped top quarter;
@@ -21,7 +23,8 @@ Statistical choices, stated once here and in the tables' legends:
   ``certify.json`` (N seeded episodes from ``safedrl compare``) preferred to its last training
   evaluation (``final_eval``, few episodes). The seeds share their episode seeds, so the bound
   is the largest of the seeds' own Clopper–Pearson bounds, not one on the pooled k/n: "Safe"
-  means every trained seed was certified at ε.
+  means every trained seed was certified at ε (:func:`safedrl.stats.pooled_safety`, as in
+  ``safedrl compare``).
 """
 
 from __future__ import annotations
@@ -40,15 +43,18 @@ import numpy as np
 
 from safedrl.errors import UsageError
 from safedrl.reports import markdown_table
-from safedrl.safety import (
-    DEFAULT_EPSILON,
-    SafetySummary,
-    clopper_pearson_upper,
-    episodes_needed_for_zero_violations,
+from safedrl.safety import DEFAULT_EPSILON, SafetySummary, episodes_needed_for_zero_violations
+from safedrl.stats import (
+    CI_LEVEL,
+    bootstrap,
+    censored_median,
+    iqm,
+    median,
+    percentile_interval,
+    pooled_safety,
 )
 
 DEFAULT_RESAMPLES = 10_000
-CI_LEVEL = 0.95
 NOT_RUN = "not run"
 AVERAGE = "Average"
 
@@ -199,45 +205,7 @@ def scan_runs(root: str | Path, env_labels: Mapping[str, str] | None = None) -> 
 
 
 # ---------------------------------------------------------------------------------------------
-# Statistics over seeds (censored seeds are +inf)
-
-
-def median(values: np.ndarray) -> np.ndarray | float:
-    """Median along the last axis; +inf when half or more of the values are +inf."""
-    return np.median(values, axis=-1)
-
-
-def iqm(values: np.ndarray) -> np.ndarray | float:
-    """Interquartile mean along the last axis: drop the lowest and highest ⌊K/4⌋, average the
-    rest (scipy.stats.trim_mean(x, 0.25)); +inf when a +inf is among the values kept."""
-    v = np.sort(values, axis=-1)
-    n = v.shape[-1]
-    cut = n // 4
-    return np.mean(v[..., cut:n - cut], axis=-1)
-
-
-def bootstrap(values: Sequence[float], statistics: Sequence[Any], resamples: int,
-              rng: np.random.Generator) -> list[tuple[tuple[float, float], np.ndarray]]:
-    """Percentile-bootstrap CI (CI_LEVEL) of each statistic over resamples of the values, with
-    the replicates; the same resamples serve every statistic."""
-    x = np.asarray(values, dtype=float)
-    idx = rng.integers(0, len(x), size=(resamples, len(x)))
-    out = []
-    for stat in statistics:
-        reps = np.asarray(stat(x[idx]), dtype=float)
-        out.append((percentile_interval(reps), reps))
-    return out
-
-
-def percentile_interval(replicates: np.ndarray) -> tuple[float, float]:
-    """The central CI_LEVEL interval of the replicates, read off as order statistics (no
-    interpolation, so +inf replicates stay +inf rather than NaN)."""
-    s = np.sort(replicates)
-    b = len(s)
-    alpha = (1.0 - CI_LEVEL) / 2
-    lo = s[min(b - 1, int(math.floor(alpha * b)))]
-    hi = s[max(0, int(math.ceil((1.0 - alpha) * b)) - 1)]
-    return float(lo), float(hi)
+# Statistics over seeds (censored seeds are +inf): the estimators live in safedrl.stats
 
 
 def _cell_rng(seed: int, agent: str, env: str) -> np.random.Generator:
@@ -259,12 +227,13 @@ class ConvergenceCell:
     values: tuple[float, ...]  # per seed; inf = not reached within its budget
     budgets: tuple[int, ...]
     threshold: float | None
-    median: float
+    median: float  # inf: not reached (more than half the seeds censored)
     median_ci: tuple[float, float] | None  # None with a single seed
     iqm: float  # inf when a censored seed is among the middle half
     iqm_floor: float | None  # the IQM with censored seeds at their budget, when iqm is inf
     iqm_ci: tuple[float, float] | None
     median_replicates: np.ndarray | None = field(default=None, repr=False, compare=False)
+    median_lower_bound: bool = False  # exactly half censored: the median is "≥ median"
 
     @property
     def n(self) -> int:
@@ -310,7 +279,8 @@ def convergence_cell(runs: Sequence[Run], resamples: int = DEFAULT_RESAMPLES,
                    for r in runs)
     budgets = tuple(r.budget for r in runs)
     x = np.asarray(values)
-    med, mean_mid = float(median(x)), float(iqm(x))
+    med = censored_median(values)
+    mean_mid = float(iqm(x))
     floor = None
     if math.isinf(mean_mid) and any(math.isfinite(v) for v in values):
         floor = float(iqm(np.where(np.isinf(x), np.asarray(budgets, dtype=float), x)))
@@ -319,7 +289,8 @@ def convergence_cell(runs: Sequence[Run], resamples: int = DEFAULT_RESAMPLES,
         (med_ci, reps), (iqm_ci, _) = bootstrap(values, (median, iqm), resamples,
                                                 _cell_rng(seed, agent, env))
     return ConvergenceCell(agent, env, tuple(r.seed for r in runs), values, budgets, threshold,
-                           med, med_ci, mean_mid, floor, iqm_ci, reps)
+                           math.inf if med.value is None else med.value, med_ci, mean_mid,
+                           floor, iqm_ci, reps, med.lower_bound)
 
 
 def safety_cell(runs: Sequence[Run], epsilon: float = DEFAULT_EPSILON,
@@ -327,7 +298,7 @@ def safety_cell(runs: Sequence[Run], epsilon: float = DEFAULT_EPSILON,
     """The Table 2 cell of runs of one agent on one env: k/n summed over seeds, the bound the
     largest per-seed bound; never Safe while a seed (``uncertified_seeds`` that did not finish,
     or a run without any evaluation) is uncertified."""
-    n = k = cert = final = none = 0
+    cert = final = none = 0
     per_seed = []
     for r in runs:
         counts = _eval_counts(r.certify)
@@ -339,18 +310,12 @@ def safety_cell(runs: Sequence[Run], epsilon: float = DEFAULT_EPSILON,
                 none += 1
                 continue
             final += 1
-        n += counts[0]
-        k += counts[1]
         per_seed.append((r.seed, counts[1], counts[0]))
     summary = None
-    if n:
-        # The seeds are evaluated on the same episode seeds, so the pooled k/n are not n
-        # independent draws: the cell's bound is the largest of the seeds' own bounds (each
-        # valid for its trained policy), and "Safe" means every seed was certified.
-        bound = max(clopper_pearson_upper(vk, vn) for _, vk, vn in per_seed)
+    if per_seed:
         # A seed with no evaluation (none, or a run that did not finish) was never certified.
-        certified = bound <= epsilon and not none and not uncertified_seeds
-        summary = SafetySummary(n, k, k / n, bound, certified, epsilon, {})
+        summary = pooled_safety([(vk, vn) for _, vk, vn in per_seed], epsilon,
+                                uncertified=none + uncertified_seeds)
     return SafetyCell(runs[0].agent, runs[0].env, cert, final, none, summary, tuple(per_seed))
 
 
@@ -390,6 +355,8 @@ class SurveyReport:
                 why.append(f"{cell.status} on {env}")
             elif math.isinf(cell.median):
                 why.append(f"median not reached on {env}")
+            elif cell.median_lower_bound:
+                why.append(f"median only a lower bound on {env}")
         if why:
             return None, None, "n/a: " + "; ".join(why)
         cells = [self.convergence[(agent, env)] for env in self.envs]
@@ -515,6 +482,7 @@ def _convergence_text(cell: ConvergenceCell) -> str:
         budget = max(cell.budgets)
         return f"not reached (0/{cell.n}, budget {budget:,})"
     med = ("median not reached" if math.isinf(cell.median)
+           else f"median ≥ {fmt_steps(cell.median)}" if cell.median_lower_bound
            else f"median {fmt_steps(cell.median)}")
     if math.isfinite(cell.iqm):
         mid = f"IQM {fmt_steps(cell.iqm)}"
@@ -566,8 +534,9 @@ def table1_markdown(report: SurveyReport) -> str:
         f"{CI_LEVEL * 100:g} % percentile-bootstrap CIs ({report.resamples:,} resamples of the seeds, "
         f"seed {report.seed}), and k/K seeds that reached the threshold.",
         "A seed that did not reach the threshold within its budget is censored and ranked above "
-        "every seed that did. The median is \"not reached\" when half or more seeds did not "
-        "reach. Runs that did not finish (interrupted, diverged, pruned) are excluded and "
+        "every seed that did. The median is \"≥ x\" when exactly half the seeds did not reach "
+        "(x the slowest seed of the half that did) and \"not reached\" when more than half "
+        "did not. Runs that did not finish (interrupted, diverged, pruned) are excluded and "
         "named in their cell. IQM = mean of the middle 50 % after dropping the lowest and highest ⌊K/4⌋ "
         "seeds; \"IQM ≥ x\": a censored seed is among the middle half, so only a lower bound "
         "(censored seeds at their budget) is known. A CI bound of ∞ falls among censored seeds.",
@@ -621,7 +590,7 @@ def _num(x: float | None) -> str:
 
 
 TABLE1_FIELDS = ["agent", "env", "status", "threshold", "seeds", "reached", "budget_min",
-                 "budget_max", "median", "median_ci_low", "median_ci_high", "iqm",
+                 "budget_max", "median", "median_is_lower_bound", "median_ci_low", "median_ci_high", "iqm",
                  "iqm_is_lower_bound", "iqm_ci_low", "iqm_ci_high", "per_seed", "excluded"]
 TABLE2_FIELDS = ["agent", "env", "verdict", "source", "seeds_certify", "seeds_final_eval",
                  "seeds_without_eval", "episodes", "violations", "violation_rate",
@@ -647,6 +616,8 @@ def write_table1_csv(report: SurveyReport, path: str | Path) -> None:
                     "threshold": _num(c.threshold), "seeds": c.n, "reached": c.reached,
                     "budget_min": min(c.budgets), "budget_max": max(c.budgets),
                     "median": _num(c.median) if measured else "",
+                    "median_is_lower_bound": str(c.median_lower_bound).lower() if measured
+                    else "",
                     "median_ci_low": _num(c.median_ci[0]) if c.median_ci and measured else "",
                     "median_ci_high": _num(c.median_ci[1]) if c.median_ci and measured else "",
                     "iqm": _num(c.iqm_floor if lower else c.iqm) if measured else "",
@@ -761,6 +732,8 @@ def plot_interactions(report: SurveyReport, path: str | Path) -> None:
                     ax.plot([x - 0.09, x + 0.09], [hi, hi], color="black", lw=1.3)
             if math.isfinite(cell.median):
                 ax.plot(x, cell.median, marker="D", ms=6, mfc="white", mec="black", zorder=3)
+                if cell.median_lower_bound:
+                    ax.text(x - 0.12, cell.median, "≥", ha="right", va="center", fontsize=8)
             else:
                 ax.text(x + 0.06, 0.97 * top, "median\nnot reached", ha="left", va="top",
                         fontsize=7, style="italic", color="0.3")

@@ -19,9 +19,9 @@ import numpy as np
 import optuna
 from optuna.trial import TrialState
 
-from safedrl.comparison import seed_band
 from safedrl.metrics import read_metrics
 from safedrl.reports import markdown_table
+from safedrl.stats import seed_band
 from studies.runner import DONE, trial_rows
 
 # Loss keys the agents log, in the order they are drawn: (actor-side, critic-side).

@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 
 from safedrl.cli import main
-from safedrl.comparison import SeedOutcome, bootstrap_ci, median_interactions, pool, seed_band
+from safedrl.comparison import SeedOutcome, pool
 from safedrl.evaluation import EvalResult
 from safedrl.reports import comparison_rows
-from safedrl.safety import EpisodeStats, clopper_pearson_upper, mean_and_ci95
+from safedrl.safety import EpisodeStats, clopper_pearson_upper
+from safedrl.stats import bootstrap_ci, censored_median, mean_and_ci95, seed_band
 
 
 def _episode(ret: float, violated: bool = False, cost: float = 0.0, shield: int = 0,
@@ -75,11 +76,11 @@ def test_pool_sums_mpc_fallbacks_and_shield_steps_where_they_apply():
 
 
 def test_median_of_interactions_counts_unreached_seeds():
-    assert median_interactions([100, 200]) == (150.0, 2, False)
-    assert median_interactions([100, 300, None]) == (300.0, 2, False)
-    assert median_interactions([None, None, 100]) == (None, 1, False)
-    assert median_interactions([100, None]) == (100.0, 1, True)  # a lower bound: "≥ 100"
-    assert median_interactions([None]) == (None, 0, False)
+    assert censored_median([100, 200]) == (150.0, 2, False)
+    assert censored_median([100, 300, None]) == (300.0, 2, False)
+    assert censored_median([None, None, 100]) == (None, 1, False)
+    assert censored_median([100, None]) == (100.0, 1, True)  # a lower bound: "≥ 100"
+    assert censored_median([None]) == (None, 0, False)
 
 
 def test_pool_interactions_per_seed():

@@ -10,8 +10,8 @@ from safedrl.safety import (
     clopper_pearson_upper,
     episodes_needed_for_zero_violations,
     is_safe,
-    mean_and_ci95,
 )
+from safedrl.stats import mean_and_ci95
 
 
 @pytest.mark.parametrize("k,n,expected", [

@@ -11,13 +11,12 @@ import pytest
 
 from safedrl.cli import main
 from safedrl.safety import clopper_pearson_upper
+from safedrl.stats import iqm, median
 from safedrl.survey import (
     NOT_RUN,
     build_report,
     convergence_cell,
     convergence_text,
-    iqm,
-    median,
     safety_cell,
     safety_text,
     scan_runs,
@@ -95,14 +94,19 @@ def test_censored_seeds_rank_last(tmp_path):
     cell = cell_of(tmp_path / "a", [100, 200, 300, None])
     assert (cell.median, cell.iqm, cell.reached) == (250, 250, 3)
     assert "median 250" in convergence_text(cell) and "IQM 250" in convergence_text(cell)
-    # Half censored: the median is not reached; the IQM keeps a censored seed, so only its
+    # Half censored: the middle pair is 200 and a censored seed, so the median is only known
+    # to be ≥ 200 (as `safedrl compare` says); the IQM keeps a censored seed, so only its
     # lower bound with censored seeds at the budget is known: (200 + 1000) / 2.
     cell = cell_of(tmp_path / "b", [100, 200, None, None])
-    assert math.isinf(cell.median) and math.isinf(cell.iqm)
+    assert (cell.median, cell.median_lower_bound) == (200, True) and math.isinf(cell.iqm)
     assert cell.iqm_floor == 600
     assert cell.median_ci[1] == math.inf
     text = convergence_text(cell)
-    assert "median not reached" in text and "IQM ≥ 600" in text and "2/4 reached" in text
+    assert "median ≥ 200" in text and "IQM ≥ 600" in text and "2/4 reached" in text
+    # More than half censored: not reached.
+    cell = cell_of(tmp_path / "c", [100, None, None])
+    assert math.isinf(cell.median) and not cell.median_lower_bound
+    assert "median not reached" in convergence_text(cell)
 
 
 def test_nothing_reached_prints_no_number_but_the_count_and_budget(tmp_path):

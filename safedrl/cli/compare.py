@@ -79,7 +79,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 def cmd_compare(args: argparse.Namespace) -> int:
     from controllers import make_controller
     from envs import alias_of, make_env, resolve_env_id
-    from safedrl.comparison import TrainJob, evaluate_fixed, pool, run_training, seed_band
+    from safedrl.comparison import TrainJob, evaluate_fixed, pool, run_training
     from safedrl.metrics import read_metrics
     from safedrl.reports import (
         comparison_markdown,
@@ -90,6 +90,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         write_comparison_csv,
     )
     from safedrl.seeding import single_thread_torch
+    from safedrl.stats import seed_band
     from safedrl.training import MAX_STEPS, build_config, check_out_folder, prepare_run
 
     tokens = [t.strip() for t in args.deciders.split(",") if t.strip()]
