@@ -176,8 +176,7 @@ def _objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, artif
             # Another worker took the last queued trial between our look and our ask.
             trial.set_user_attr("skipped", "no queued trial was left for this worker")
             raise optuna.TrialPruned("skipped")
-        params = _suggest(trial, defn)
-        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+        params = _suggest(trial, defn)  # work() has named this trial's worker already
         overrides = {**defn.fixed, **params}
         returns, costs, bounds, violations, conv, dirs = [], [], [], [], [], []
         start = time.perf_counter()
@@ -359,7 +358,7 @@ def work(study: optuna.Study, defn: StudyDef, runs_root: Path, progress: bool,
                     raise disk_full[0]
             except KeyboardInterrupt:
                 _DEFERRED_STOP.clear()
-                _fail_left_running(study)
+                _fail_running_of(study, [os.getpid()])
                 _log(f"{label}{_stopped(study, failed_before)}")
                 raise Stopped from None
             ran += 1
@@ -390,13 +389,14 @@ def _mine(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
                 f":{os.getpid()}")]
 
 
-def _fail_left_running(study: optuna.Study) -> None:
-    """Mark failed what this worker leaves RUNNING (Optuna fails the trial whose objective
-    was stopped; this is for anything else, so that the next command queues it again)."""
-    with contextlib.suppress(Exception):  # the storage is gone too: nothing more to do
-        me = f":{os.getpid()}"
+def _fail_running_of(study: optuna.Study, pids: list[int]) -> None:
+    """Mark failed what the workers ``pids`` leave RUNNING, so that the next command queues it
+    again: a trial of this worker stopped outside its objective (Optuna fails the one whose
+    objective was stopped), or of a worker killed, which cannot do it itself."""
+    with contextlib.suppress(Exception):  # the storage is gone too: nothing more to do here
+        ends = tuple(f":{pid}" for pid in pids)
         for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-            if t.user_attrs.get("worker", "").endswith(me):
+            if t.user_attrs.get("worker", "").endswith(ends):
                 with contextlib.suppress(Exception):  # finished meanwhile
                     study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
 
@@ -664,15 +664,10 @@ def _run_workers(defn: StudyDef, url: str, runs_root: str | Path, heartbeat_s: f
 
 
 def _fail_trials_of(defn: StudyDef, url: str, heartbeat_s: float, pids: list[int]) -> None:
-    """A killed worker cannot mark its trial failed: do it here, so that it is queued again."""
-    with contextlib.suppress(Exception):  # the storage is gone too: a later heartbeat check fails it
-        study = optuna.load_study(study_name=study_name(defn),
-                                  storage=open_storage(url, heartbeat_s))
-        ends = tuple(f":{pid}" for pid in pids)
-        for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-            if t.user_attrs.get("worker", "").endswith(ends):
-                with contextlib.suppress(Exception):
-                    study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+    """For the parent, which holds no study: a later heartbeat check fails what this misses."""
+    with contextlib.suppress(Exception):
+        _fail_running_of(optuna.load_study(study_name=study_name(defn),
+                                           storage=open_storage(url, heartbeat_s)), pids)
 
 
 def _ask_to_stop(procs: list[multiprocessing.process.BaseProcess]) -> None:

@@ -94,6 +94,8 @@ def deployed_env(env, decider, env_name: str):
 
 
 def check_seed(seed: int, flag: str = "--seed") -> None:
+    # Imported when called: safedrl.training imports torch, which building the parser must
+    # not (--reproducible pins the kernels before torch loads).
     from safedrl.training import check_seed as check
 
     check(seed, flag)
