@@ -534,6 +534,15 @@ def _stop_once() -> None:
 
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
+    # A stop raised inside a finalizer is swallowed by Python with an "Exception ignored"
+    # traceback; it is remembered and raised again at a safe point, so say nothing of it.
+    default_hook = sys.unraisablehook
+
+    def quiet_stops(unraisable) -> None:
+        if not isinstance(unraisable.exc_value, KeyboardInterrupt):
+            default_hook(unraisable)
+
+    sys.unraisablehook = quiet_stops
 
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
