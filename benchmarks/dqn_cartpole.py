@@ -37,8 +37,8 @@ import numpy as np
 import torch
 
 from envs import make_env
+from safedrl.app import prepare_run, train
 from safedrl.evaluation import evaluate
-from safedrl.training import prepare_run, train
 
 ENV_ID = "CartPole-v1"
 EVAL_SEED = 10_000
@@ -76,7 +76,7 @@ def run_ours(steps: int, seed: int, double_q: bool, episodes: int) -> dict[str, 
     with tempfile.TemporaryDirectory() as tmp:
         spec = prepare_run("dqn", ENV_ID, steps, seed, overrides=overrides,
                            out=Path(tmp) / "run", eval_every=steps, eval_episodes=1,
-                           progress=False, tensorboard=False, env_maker=make_env)
+                           progress=False, tensorboard=False)
         result = train(spec)
     wall = float(result.summary["wall_s"])
     return {"wall_s": wall, "steps_per_s": steps / wall,

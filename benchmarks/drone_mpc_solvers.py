@@ -8,6 +8,7 @@ graph, and the JIT compilation when on), the solve time's median, p99 and maximu
 busy machine added), failed and timed-out solves, fallbacks, violations and the mean return.
 
 Target (issue 5): at horizon 20, median solve at most 2 ms and p99 at most 10 ms.
+docs/controllers.md has the figures, with the machine they were measured on.
 
 Run::
 

@@ -7,19 +7,9 @@ a decision's solve time (all its candidate lanes' solves, with building their pa
 median, p99 and maximum in wall time and the thread's CPU time beside it, failed and timed-out
 decisions, failed candidate solves, fallbacks, violations and the mean return.
 
-Measured (10 episodes, seeds 0–9, horizon 15, on a 2-core machine shared with other work, load
-average about 3.4; ms per decision, all candidate lanes together):
-
-    | solver    | p50 ms | p99 ms | max ms | CPU p50 | failed cand. | fallbacks | viol. | return      |
-    | rti/hpipm |  10.9  |  32.8  |   50   |   8.3   |      0       |     0     | 0/10  | 118.4 ± 5.6 |
-    | rti/qrqp  |  15.5  | 255.0  |  507   |  11.5   |   1391       |     5     | 1/10  | 118.7 ± 5.6 |
-    | rti/osqp  |  32.4  |  96.1  |  114   |  32.0   |   1584       |     0     | 0/10  | 118.4 ± 5.6 |
-    | sqp/hpipm |  13.2  |  27.3  |  631   |  13.0   |      1       |     0     | 0/10  | 118.4 ± 5.6 |
-    | ipopt     |  30.6  | 194.5  |  257   |  29.2   |    316       |     0     | 0/10  | 118.4 ± 5.6 |
-
-sqp/qrqp was stopped after more than 8 minutes on its 10 episodes (over 25 ms a decision).
 A "failed candidate" is one lane's solve the solver did not report as a success (qrqp's active
 set and OSQP's tolerance, IPOPT's iteration limit): that lane is dropped for the decision.
+docs/controllers.md has the figures, with the machine they were measured on.
 
 Run::
 

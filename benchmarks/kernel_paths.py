@@ -50,7 +50,7 @@ import hashlib, json, sys, tempfile, time
 import numpy as np
 import torch
 from envs import make_env
-from safedrl.training import prepare_run, train
+from safedrl.app import prepare_run, train
 agent, env, steps, seed = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 if agent == "random":  # no learning: the env's own float path, under seeded random actions
     world = make_env(env)
@@ -68,7 +68,7 @@ if agent == "random":  # no learning: the env's own float path, under seeded ran
     sys.exit(0)
 with tempfile.TemporaryDirectory() as tmp:
     spec = prepare_run(agent, env, steps, seed, out=tmp + "/run", eval_every=steps,
-                       eval_episodes=5, progress=False, tensorboard=False, env_maker=make_env)
+                       eval_episodes=5, progress=False, tensorboard=False)
     start = time.perf_counter()
     result = train(spec)
     wall = time.perf_counter() - start

@@ -59,17 +59,17 @@ def measure(case: str, seed: int) -> dict:
     import tempfile
 
     from envs import make_env
+    from safedrl.app import prepare_run, train
     from safedrl.evaluation import evaluate
     from safedrl.metrics import interactions_to_convergence
     from safedrl.seeding import seed_everything
-    from safedrl.training import prepare_run, train
 
     tmp = Path(tempfile.mkdtemp())
     if case in CURVES:
         agent, env, steps, every, overrides = CURVES[case]
         spec = prepare_run(agent, env, steps, seed, overrides=overrides, out=tmp / "run",
                            eval_every=every, eval_episodes=10, progress=False,
-                           tensorboard=False, env_maker=make_env)
+                           tensorboard=False)
         result = train(spec)
         returns = [m["return_mean"] for m in result.metrics]
         steps_to = (interactions_to_convergence([m["step"] for m in result.metrics], returns,
@@ -78,8 +78,7 @@ def measure(case: str, seed: int) -> dict:
     if case.startswith("chance-"):
         agent = case.split("-", 1)[1]
         spec = prepare_run(agent, "cartpole", 20_000, seed, out=tmp / "run", eval_every=20_000,
-                           eval_episodes=1, progress=False, tensorboard=False,
-                           env_maker=make_env)
+                           eval_episodes=1, progress=False, tensorboard=False)
         result = train(spec)
         s = evaluate(result.agent, make_env("cartpole"), 100, seed=5_000).summary()
         return {"violation_rate": s["violation_rate"], "return_mean": s["return_mean"]}

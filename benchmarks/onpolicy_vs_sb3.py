@@ -51,8 +51,8 @@ import numpy as np
 import torch
 
 from envs import make_env
+from safedrl.app import prepare_run, train
 from safedrl.evaluation import evaluate
-from safedrl.training import prepare_run, train
 
 EVAL_SEED = 10_000
 SPEED_TARGET = 1.5
@@ -122,7 +122,7 @@ def run_ours(env_id: str, algo: str, steps: int, seed: int, episodes: int) -> di
         spec = prepare_run(algo, env_id, steps, seed,
                            overrides=HYPERPARAMETERS[(env_id, algo)], out=Path(tmp) / "run",
                            eval_every=steps, eval_episodes=1, progress=False,
-                           tensorboard=False, env_maker=make_env)
+                           tensorboard=False)
         cpu = time.process_time()
         result = train(spec)
         cpu = time.process_time() - cpu

@@ -42,8 +42,8 @@ import torch
 
 from envs import make_env
 from safedrl.agents.td3 import TD3Config
+from safedrl.app import prepare_run, train
 from safedrl.evaluation import evaluate
-from safedrl.training import prepare_run, train
 
 EVAL_SEED = 10_000
 TARGET_SPEED_RATIO = 1.5
@@ -75,7 +75,7 @@ def run_ours(env_name: str, steps: int, seed: int, config: TD3Config,
     with tempfile.TemporaryDirectory() as tmp:
         spec = prepare_run("td3", env_name, steps, seed, overrides=overrides,
                            out=Path(tmp) / "run", eval_every=steps, eval_episodes=1,
-                           progress=False, tensorboard=False, env_maker=make_env)
+                           progress=False, tensorboard=False)
         cpu = time.process_time()
         result = train(spec)
         cpu = time.process_time() - cpu

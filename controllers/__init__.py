@@ -1,12 +1,15 @@
 """The controller registry: name → controller class.
 
-A controller class has ``kind`` (``"rule"`` or ``"mpc"``) and ``envs``, the gymnasium ids it
-drives. The generic names ``rule`` and ``mpc`` resolve to the env's own controller of that kind.
-Controllers are built with the env they will drive, for those that read its state.
+A controller class has ``kind`` (``"rule"`` or ``"mpc"``), ``envs``, the gymnasium ids it
+drives, and ``Options``, a frozen dataclass of what can be set on it (empty for most rule
+controllers). The generic names ``rule`` and ``mpc`` resolve to the env's own controller of that
+kind. Controllers are built with the env they will drive, for those that read its state.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -17,6 +20,8 @@ from controllers.drone_mpc import DroneMPCController
 from controllers.drone_pid import DronePIDController
 from controllers.highway_mpc import HighwayMPCController
 from controllers.highway_rule import HighwayRuleController
+from controllers.options import OptionError
+from safedrl.config import apply_overrides
 from safedrl.errors import UsageError
 
 CONTROLLERS: dict[str, type] = {
@@ -53,5 +58,25 @@ def controller_class(name: str, env_id: str) -> type:
     return cls
 
 
-def make_controller(name: str, env_id: str, env: gym.Env, **options: Any):
-    return controller_class(name, env_id)(env, **options)
+def controller_options(name: str, env_id: str) -> dict[str, Any]:
+    """The options of controller ``name`` on ``env_id`` and their defaults (empty: none)."""
+    defaults = controller_class(name, env_id).Options()
+    return {f.name: getattr(defaults, f.name) for f in dataclasses.fields(defaults)}
+
+
+def make_controller(name: str, env_id: str, env: gym.Env,
+                    overrides: Mapping[str, str | Any] | None = None):
+    """Controller ``name`` for ``env_id``, driving ``env``, with ``overrides`` (``--set``'s
+    strings, or typed values) applied to its default options as agents' configs are: an
+    unknown key, a bad value or options that do not fit the env are a one-line UsageError."""
+    cls = controller_class(name, env_id)
+    what = f"{name} options"
+    if overrides and not dataclasses.fields(cls.Options):
+        # apply_overrides would list no allowed keys, which reads as a broken message.
+        raise UsageError(f"unknown {what} key {next(iter(overrides))!r}; {name} on {env_id} "
+                         "has no options")
+    options = apply_overrides(cls.Options(), overrides or {}, what)
+    try:
+        return cls(getattr(env, "unwrapped", env), options)
+    except OptionError as exc:
+        raise UsageError(f"bad {what} for {env_id}: {exc}") from None

@@ -31,6 +31,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from controllers.options import NoOptions
 from envs.arm import ArmEnv, split_obs
 from envs.arm_geometry import chain_points, disc_clearance, mass_matrix
 
@@ -49,8 +50,9 @@ CHECK_STEP = 0.01  # rad between the poses checked along a segment
 class ArmRuleController:
     kind = "rule"
     envs = ("safedrl/PlanarArm-v0",)
+    Options = NoOptions
 
-    def __init__(self, env: ArmEnv):
+    def __init__(self, env: ArmEnv, options: NoOptions | None = None):
         self.env = env
         self.n = env.n_links
         self.lengths = env.lengths

@@ -11,6 +11,8 @@ from typing import Any
 
 import gymnasium as gym
 
+from controllers.options import NoOptions
+
 PUSH_LEFT, PUSH_RIGHT = 0, 1
 ANGLE_BAND = 0.01  # rad
 
@@ -18,8 +20,9 @@ ANGLE_BAND = 0.01  # rad
 class CartPoleRuleController:
     kind = "rule"
     envs = ("safedrl/CartPoleSafe-v0", "CartPole-v1", "CartPole-v0")
+    Options = NoOptions
 
-    def __init__(self, env: gym.Env | None = None):
+    def __init__(self, env: gym.Env | None = None, options: NoOptions | None = None):
         self.env = env
 
     def act(self, obs: Any, explore: bool = False) -> int:

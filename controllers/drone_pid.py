@@ -19,11 +19,13 @@ well below the 30 Hz loop rate) and checked on seeded episodes.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from controllers.options import check_nonnegative, check_positive
 from envs import crazyflie as cf
 
 
@@ -31,15 +33,41 @@ class DronePIDController:
     kind = "rule"
     envs = ("safedrl/DroneHover-v0",)
 
-    def __init__(self, env: gym.Env | None = None, kp_pos: tuple = (2.25, 2.25, 4.0),
-                 kd_pos: tuple = (3.0, 3.0, 4.0), ki_pos: tuple = (0.2, 0.2, 0.5),
-                 kp_att: tuple = (150.0, 150.0, 16.0), kd_att: tuple = (22.0, 22.0, 8.0),
-                 max_tilt: float = 0.3, integral_limit: float = 0.5):
+    @dataclass(frozen=True)
+    class Options:
+        """The gains, x and y alike (the airframe is symmetric), so that each is one number
+        for ``--set``."""
+
+        kp_horizontal: float = 2.25  # position loop, 1/s²
+        kp_vertical: float = 4.0
+        kd_horizontal: float = 3.0  # 1/s
+        kd_vertical: float = 4.0
+        ki_horizontal: float = 0.2  # 1/s³
+        ki_vertical: float = 0.5
+        kp_tilt: float = 150.0  # attitude loop, 1/s²
+        kp_yaw: float = 16.0
+        kd_tilt: float = 22.0  # 1/s
+        kd_yaw: float = 8.0
+        max_tilt: float = 0.3  # rad, the tilt set-points' bound
+        integral_limit: float = 0.5  # m·s, on each axis's integrated position error
+
+        def __post_init__(self) -> None:
+            check_nonnegative(self, "kp_horizontal", "kp_vertical", "kd_horizontal",
+                              "kd_vertical", "ki_horizontal", "ki_vertical", "kp_tilt",
+                              "kp_yaw", "kd_tilt", "kd_yaw", "integral_limit")
+            check_positive(self, "max_tilt")
+
+    def __init__(self, env: gym.Env | None = None, options: Options | None = None):
+        o = self.options = self.Options() if options is None else options
+        env = getattr(env, "unwrapped", env)
         self.rpm_range = float(getattr(env, "rpm_range", 0.05))
         self.dt = 1.0 / float(getattr(env, "control_hz", 30))
-        self.kp_pos, self.kd_pos, self.ki_pos = map(np.asarray, (kp_pos, kd_pos, ki_pos))
-        self.kp_att, self.kd_att = np.asarray(kp_att), np.asarray(kd_att)
-        self.max_tilt, self.integral_limit = max_tilt, integral_limit
+        self.kp_pos = np.array([o.kp_horizontal, o.kp_horizontal, o.kp_vertical])
+        self.kd_pos = np.array([o.kd_horizontal, o.kd_horizontal, o.kd_vertical])
+        self.ki_pos = np.array([o.ki_horizontal, o.ki_horizontal, o.ki_vertical])
+        self.kp_att = np.array([o.kp_tilt, o.kp_tilt, o.kp_yaw])
+        self.kd_att = np.array([o.kd_tilt, o.kd_tilt, o.kd_yaw])
+        self.max_tilt, self.integral_limit = o.max_tilt, o.integral_limit
         self.integral = np.zeros(3)
 
     def reset(self) -> None:

@@ -1,5 +1,5 @@
-"""highway-env's kinematic bicycle in CasADi, and a prediction of the other vehicles, for the
-highway MPC.
+"""highway-env's kinematic bicycle in CasADi, and the prediction of the other vehicles, for the
+highway controllers.
 
 **The ego.** highway-env's ``Vehicle.step`` (highway_env/vehicle/kinematics.py) moves a car of
 length L = ``Vehicle.LENGTH`` (5 m) by
@@ -17,16 +17,25 @@ lane — s along it, d across it, ψ relative to its heading — it is the same 
 how the MPC uses it. The input is the env's action u ∈ [-1, 1]² mapped as ContinuousAction maps
 it: a = lmap(u₀, [-1, 1], acceleration_range), δ = lmap(u₁, [-1, 1], steering_range).
 
-**The others.** Along their lane two ways: at constant speed, and holding the acceleration
-highway-env's IDM gave them this step (``action["acceleration"]``) until they stop; the MPC
-keeps its distance from the worse of the two (the nearer for a car ahead, the farther for one
-behind). Their lateral offset fades toward the centre of the lane highway-env is steering them to
-(``target_lane_index``) with a 1 s time constant; obstacles stand still. Chosen over rolling
-highway-env's IDM forward because IDM's acceleration depends on the car in front of each car (and
-on the ego), so a faithful rollout is a small traffic simulation per decision in Python, while
-the MPC re-plans every 0.2 s from measured positions and keeps a headway margin (0.5 s by
-default, 15 m at 30 m/s) above the danger threshold. The bracket is there for the merge, whose
-cars on the ramp brake hard for the end of their lane.
+**The others.** One model of another vehicle, for both highway controllers: it drives on along
+the lane highway-env is steering it to (``target_lane_index``) and its route, its lateral offset
+from that lane fading with the time constant ``LANE_CHANGE_TIME``; a vehicle without a lane (an
+obstacle) keeps its velocity. Chosen over rolling highway-env's IDM forward because IDM's
+acceleration depends on the car in front of each car (and on the ego), so a faithful rollout is
+a small traffic simulation per decision in Python, while both controllers re-decide every 0.2 s
+from measured positions and keep a headway margin above the danger threshold.
+
+Each controller reads it in its own frame, hence two functions:
+
+- :func:`predict`, for the MPC, in the straight frame of its road (s along, d across) at the
+  plan's stages, which its gap constraints are linear in. Along the frame it brackets the
+  speed: at constant speed, and holding the acceleration highway-env's IDM gave the car this
+  step (``action["acceleration"]``) until it stops; the MPC keeps its distance from the worse of
+  the two (the nearer for a car ahead, the farther for one behind). The bracket is there for the
+  merge, whose cars on the ramp brake hard for the end of their lane.
+- :func:`predict_along_route`, for the rule driver's conflict test, as world positions and
+  headings at constant speed along the lane and the route, which on the intersection and the
+  roundabout turn: no straight frame holds them.
 """
 
 from __future__ import annotations
@@ -42,7 +51,7 @@ NQ = 4  # the car: (s, d, ψ, v)
 NX = 8  # the MPC's state: (s, d, ψ, v − v_ref, u_acc, u_steer, σ_gap, σ_road)
 NU = 4  # the MPC's input: (Δu_acc, Δu_steer, next σ_gap, next σ_road)
 INTEGRATORS = ("euler", "rk4")
-LANE_CHANGE_TIME = 1.0  # s, time constant of another car's move to its target lane
+LANE_CHANGE_TIME = 1.0  # s, time constant of another vehicle's move to its target lane
 
 
 def lmap(u: ca.SX | float, lo: float, hi: float):
@@ -159,3 +168,23 @@ def predict(others: list, net, origin: np.ndarray, direction: np.ndarray,
     d = d_to[:, None] + (d0 - d_to)[:, None] * fade[None, :]
     return Predicted(np.minimum(s, s_acc), np.maximum(s, s_acc), d, speed, half_l, half_w,
                      lane_d)
+
+
+def predict_along_route(net, other, times: tuple[float, ...]) -> list:
+    """(position, heading) of another vehicle at ``times``: at constant speed along its target
+    lane and route, its offset from that lane fading with LANE_CHANGE_TIME; an object without
+    a lane to follow keeps its velocity."""
+    if getattr(other, "target_lane_index", None) is None:
+        return [(other.position + other.velocity * t, other.heading) for t in times]
+    lane_index = other.target_lane_index
+    s, lateral = net.get_lane(lane_index).local_coordinates(other.position)
+    route = [lane_index]
+    rest = other.route or []
+    for _from, _to, _id in rest[1:] if rest and rest[0][:2] == lane_index[:2] else rest:
+        if _id is None:  # highway-env routes name roads; keep the lane id the road has
+            _id = min(route[-1][2], len(net.graph[_from][_to]) - 1)
+        route.append((_from, _to, _id))
+    return [net.position_heading_along_route(route, s + other.speed * t,
+                                             lateral * math.exp(-t / LANE_CHANGE_TIME),
+                                             lane_index)
+            for t in times]

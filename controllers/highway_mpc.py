@@ -4,7 +4,8 @@ shooting, one problem per candidate lane.
 Every decision solves, from the ego's state read off the road (``env.road_state()``), a horizon
 of ``horizon`` decision periods (0.2 s each) for each candidate lane — the ego's lane and the
 lanes beside it that it may change into — and plays the first action of the cheapest feasible
-one:
+one. The multiple-shooting NLP, the warm start's shift, the solve record and the fallbacks are
+:class:`controllers.mpc_base.MultipleShootingMPC`'s; this module gives the road:
 
 - **Frame**: the straight road, in the frame of the ego's lane at the episode's start; every
   lane on the road ahead is parallel to it (highway, merge), so each candidate's problem is
@@ -45,19 +46,16 @@ one:
 
 The solver is an option (:mod:`controllers.mpc_solvers`): ``"rti"``, ``"sqp"`` or ``"ipopt"``,
 ``qp_solver`` ``"hpipm"``, ``"qrqp"`` or ``"osqp"``. The default, RTI with HPIPM, was picked by
-``benchmarks/highway_mpc_solvers.py`` (its docstring has the table): on seeds 0–9 it decided in
-10.9 ms median, 32.8 ms p99 (three lanes' solves), against 13.2 / 27.3 ms for SQP with HPIPM
-iterated to convergence and 30.6 / 194.5 ms for IPOPT, with no failed solve and the same
-return (118.4) and violations (0/10) as both; with qrqp or OSQP as the QP solver, many of
-RTI's QPs were reported failed (qrqp: 5 fallbacks and a violation).
+``benchmarks/highway_mpc_solvers.py``: about as fast as converged SQP with HPIPM and much faster
+than IPOPT, with the same driving; with qrqp or OSQP as the QP solver many of RTI's QPs were
+reported failed (docs/controllers.md has the figures).
 
-Every decision's solves are timed together, with the building of their parameters (the
-prediction, the rows' coefficients), since a control loop waits for both. A candidate's solve that fails, raises, returns
-non-finite numbers or takes longer than ``time_limit`` (one decision period by default) is
-dropped; when every candidate is dropped the controller plays the next action of its last good
-plan, and once that plan is spent, the IDM/MOBIL rule driver (:mod:`controllers.highway_rule`),
-restarted at each such spell so it keeps the lane the ego is in; each case is counted and
-reported by :meth:`HighwayMPCController.diagnostics`.
+A decision's time is that of all its candidates' solves together, with the building of their
+parameters (the prediction, the rows' coefficients), since a control loop waits for both. A
+candidate's solve that is not usable is dropped; when every candidate is dropped the controller
+falls back to its last good plan, then to the IDM/MOBIL rule driver
+(:mod:`controllers.highway_rule`), restarted at each such spell so it keeps the lane the ego is
+in.
 
 Scope: highway-continuous and merge-continuous, whose roads are straight. The roundabout's lanes
 are arcs and the intersection's route turns across traffic: the straight-frame model would need
@@ -68,8 +66,8 @@ lane (conflict zones); neither is done, so those ids are not in ``envs``.
 from __future__ import annotations
 
 import math
-import time
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal
 
 import casadi as ca
 import gymnasium as gym
@@ -79,7 +77,10 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from controllers.highway_model import NU, NX, bicycle, lmap, mpc_dynamics, predict
 from controllers.highway_rule import HighwayRuleController
-from controllers.mpc_solvers import TIMEOUT_STATUSES, SolveRecord, Transcription, make_solver
+from controllers.mpc_base import Bounds, MPCOptions, MultipleShootingMPC, Warm
+from controllers.mpc_solvers import Transcription
+from controllers.options import check_nonnegative, check_positive, check_positive_int
+from safedrl.config import check
 
 STAGE = NX + NU
 ROW_OPEN = 1e3  # the open side of a constraint row: finite (HPIPM), beyond any gap considered
@@ -88,20 +89,49 @@ LATERAL_BUFFER = 0.5  # m added to half widths for the physical overlap test
 PARALLEL = 1e-6  # |sin| of the angle under which a lane counts as parallel to the frame
 
 
-class HighwayMPCController(SolveRecord):
-    kind = "mpc"
+class HighwayMPCController(MultipleShootingMPC):
     envs = ("safedrl/HighwayContinuous-v0", "safedrl/MergeContinuous-v0")
 
-    def __init__(self, env: gym.Env, solver: str = "rti", qp_solver: str = "hpipm",
-                 horizon: int = 15, integrator: str = "euler", headway_margin: float = 0.5,
-                 rear_headway: float = 0.5, road_margin: float = 1.0, max_obstacles: int = 6,
-                 max_lateral_acc: float = 4.0,
-                 q_lateral: float = 0.5, q_heading: float = 5.0, q_speed: float = 0.2,
-                 r_acc: float = 0.5, r_steer: float = 1.0, r_acc_rate: float = 1.0,
-                 r_steer_rate: float = 20.0, q_slack: float = 1e3, slack_tolerance: float = 0.5,
-                 change_cost: float = 10.0, right_bias: float = 2.0, max_iter: int = 50,
-                 time_limit: float | None = None, compiler: str | None = "gcc"):
-        env = getattr(env, "unwrapped", env)
+    @dataclass(frozen=True, kw_only=True)
+    class Options(MPCOptions):
+        horizon: int = 15  # decision periods (0.2 s) planned
+        integrator: Literal["euler", "rk4"] = "euler"  # euler: highway-env's own steps
+        headway_margin: float = 0.5  # s above the env's headway threshold, in the car's lane
+        rear_headway: float = 0.5  # s, beside the ego's lane and ahead of a car behind
+        road_margin: float = 1.0  # m from the ego's centre to the road's edge
+        max_obstacles: int = 6  # cars constrained per decision, the nearest
+        max_lateral_acc: float = 4.0  # m/s²
+        q_lateral: float = 0.5
+        q_heading: float = 5.0
+        q_speed: float = 0.2
+        r_acc: float = 0.5  # effort, on the action carried in the state
+        r_steer: float = 1.0
+        r_acc_rate: float = 1.0  # rate, on the action's change
+        r_steer_rate: float = 20.0
+        q_slack: float = 1e3  # per m² of the road's and the gaps' slack
+        slack_tolerance: float = 0.5  # m of slack above which a plan is infeasible
+        change_cost: float = 10.0  # added to a lane other than the one aimed at
+        right_bias: float = 2.0  # taken off per lane to the right
+
+        def __post_init__(self) -> None:
+            super().__post_init__()
+            check(self.integrator in ("euler", "rk4"),
+                  f"unknown integrator {self.integrator!r}; allowed: euler, rk4")
+            check_positive_int(self, "max_obstacles")
+            check_nonnegative(self, "headway_margin", "rear_headway", "road_margin",
+                              "q_lateral", "q_heading", "q_speed", "r_acc", "r_steer",
+                              "change_cost", "right_bias", "slack_tolerance")
+            # R must be positive definite on the action's change, and the slacks priced.
+            check_positive(self, "max_lateral_acc", "r_acc_rate", "r_steer_rate", "q_slack")
+
+    options: Options
+    summed_diagnostics: ClassVar[tuple[str, ...]] = (
+        *MultipleShootingMPC.summed_diagnostics, "mpc_candidate_solves",
+        "mpc_candidate_failures", "mpc_lane_changes")
+
+    # --- the NLP, built once ----------------------------------------------------------------
+
+    def _build(self, env: gym.Env) -> Transcription:
         if not hasattr(env, "road_state"):
             raise TypeError(f"{type(self).__name__} drives safedrl's highway-env worlds, which "
                             f"expose road_state(); got {type(env).__name__}")
@@ -109,144 +139,66 @@ class HighwayMPCController(SolveRecord):
         if not st.continuous:
             raise ValueError(f"{type(self).__name__} needs a continuous-action variant, "
                              f"got {type(env).__name__}")
-        for name, value in (("horizon", horizon), ("max_obstacles", max_obstacles)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        nonneg = {"headway_margin": headway_margin, "rear_headway": rear_headway,
-                  "road_margin": road_margin, "q_lateral": q_lateral, "q_heading": q_heading,
-                  "q_speed": q_speed, "r_acc": r_acc, "r_steer": r_steer,
-                  "change_cost": change_cost, "right_bias": right_bias,
-                  "slack_tolerance": slack_tolerance}
-        for name, value in nonneg.items():
-            if not (value >= 0.0 and math.isfinite(value)):
-                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-        positive = {"max_lateral_acc": max_lateral_acc, "r_acc_rate": r_acc_rate, "r_steer_rate": r_steer_rate, "q_slack": q_slack}
-        for name, value in positive.items():
-            if not (value > 0.0 and math.isfinite(value)):
-                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        o = self.options
         self.env = env
-        self.horizon, self.max_obstacles = horizon, max_obstacles
         self.dt = st.decision_period
-        self.time_limit = self.dt if time_limit is None else float(time_limit)
         self.v_ref = st.cruise_speed
-        self.headway = st.headway_s + headway_margin
-        self.rear_headway, self.road_margin = rear_headway, road_margin
-        self.slack_tolerance = slack_tolerance
-        self.max_lateral_acc = max_lateral_acc
+        self.headway = st.headway_s + o.headway_margin
         self.steering_range = st.steering_range
-        self.change_cost, self.right_bias = change_cost, right_bias
         substeps = round(st.decision_period / st.simulation_period)
         self.car = bicycle(st.acceleration_range, st.steering_range, self.dt, substeps,
-                           integrator)
+                           o.integrator)
         self.model = mpc_dynamics(self.car, self.v_ref, self.dt)
-        self.Q = np.diag([0.0, q_lateral, q_heading, q_speed, r_acc, r_steer, q_slack, q_slack])
-        self.R = np.diag([r_acc_rate, r_steer_rate, 1e-6, 1e-6])
-        problem = self._transcribe()
+        self.Q = np.diag([0.0, o.q_lateral, o.q_heading, o.q_speed, o.r_acc, o.r_steer,
+                          o.q_slack, o.q_slack])
+        self.R = np.diag([o.r_acc_rate, o.r_steer_rate, 1e-6, 1e-6])
+        problem = self._transcribe_road()
         self._hessian = problem.hessian.sparse()
-        self._shift_maps()
-        self.solver = make_solver(problem, solver, qp_solver, max_iter, self.time_limit,
-                                  compiler)
-        self.label = solver if solver == "ipopt" else f"{solver}/{qp_solver}"
-        self._rollout = self.model.mapaccum(horizon)
-        self.times = self.dt * np.arange(horizon + 1)  # now, then the stages x_1 … x_N
+        self._s_index = np.arange(self.horizon + 1) * STAGE
+        self.times = self.dt * np.arange(self.horizon + 1)  # now, then the stages x_1 … x_N
         self.default = HighwayRuleController(env)
-
-        # Per decision: the time of all its candidates' solves together; a failure is a
-        # decision with no usable candidate.
-        self._start_record()
+        # Counted over the controller's life, as the base's record is; a decision's failure
+        # is one with no usable candidate.
         self.candidate_solves = 0
         self.candidate_failures = 0
         self.lane_changes = 0
-        self.reset()
+        return problem
 
-    # --- the NLP, built once ----------------------------------------------------------------
-
-    def _transcribe(self) -> Transcription:
-        """w = (x0, w0, x1, w1, …, x_N); p = (measured x0, then per stage k = 1…N the obstacle
-        rows' coefficients (c_s, c_v, c_0) × max_obstacles and the road's lo, hi).
-        g = (gap 0, x0 − measured, gap 1, path(x1), …, gap N−1, path(x_{N−1}), path(x_N)),
-        gap k = F(x_k, w_k) − x_{k+1}, path(x) = (c_s·s + c_v·(v − v_ref) + c_0 + σ_gap per
-        obstacle, d − lo + σ_road, hi − d + σ_road), all ≥ 0."""
-        n, m = self.horizon, self.max_obstacles
-        self._n_par = 3 * m + 2
-        self._n_path = m + 3
-        w = ca.MX.sym("w", n * STAGE + NX)
-        p = ca.MX.sym("p", NX + n * self._n_par)
-        measured = p[:NX]
-        coeffs = ca.reshape(p[NX:], self._n_par, n)
-        stages = ca.reshape(w[: n * STAGE], STAGE, n)
-        xs, inputs = stages[:NX, :], stages[NX:, :]
-        reached = ca.horzcat(stages[:NX, 1:], w[n * STAGE:])
-        x, c = ca.SX.sym("x", NX), ca.SX.sym("c", self._n_par)
+    def _transcribe_road(self) -> Transcription:
+        """The road's NLP (the layout is the base's, the inputs w_k): per stage k = 1…N,
+        c = the obstacle rows' coefficients (c_s, c_v, c_0) × max_obstacles and the road's
+        lo, hi; path(x, c) = (c_s·s + c_v·(v − v_ref) + c_0 + σ_gap per obstacle,
+        d − lo + σ_road, hi − d + σ_road), all ≥ 0, and the lateral acceleration."""
+        o = self.options
+        m = o.max_obstacles
+        n_par = 3 * m + 2
+        x, c = ca.SX.sym("x", NX), ca.SX.sym("c", n_par)
         # The centre's lateral acceleration v·ψ̇ = v² sin β / (L/2), from the action in x.
         beta = ca.atan(0.5 * ca.tan(lmap(x[5], *self.steering_range)))
         lateral_acc = (x[3] + self.v_ref) ** 2 * ca.sin(beta) / (0.5 * Vehicle.LENGTH)
         rows = ca.vertcat(c[:m] * x[0] + c[m:2 * m] * x[3] + c[2 * m:3 * m] + x[6],
                           x[1] - c[3 * m] + x[7], c[3 * m + 1] - x[1] + x[7], lateral_acc)
         path = ca.Function("path", [x, c], [rows])
-        gaps = self.model.map(n)(xs, inputs) - reached
-        paths = path.map(n)(reached, coeffs)
-        parts = [gaps[:, 0], xs[:, 0] - measured]
-        for k in range(1, n):
-            parts += [gaps[:, k], paths[:, k - 1]]
-        g = ca.vertcat(*parts, paths[:, n - 1])
-        npath = self._n_path
-        self._gap_rows = [np.arange(NX)] + [np.arange(2 * NX + (k - 1) * (NX + npath),
-                                                      3 * NX + (k - 1) * (NX + npath))
-                                            for k in range(1, n)]
-        self._path_rows = [rows_[-1] + 1 + np.arange(npath) for rows_ in self._gap_rows[1:]]
-        self._path_rows.append(2 * NX + (n - 1) * (NX + npath) + np.arange(npath))
-
-        zero = np.zeros(NX)
-        low, high = np.zeros(npath), np.full(npath, ROW_OPEN)
-        low[-1], high[-1] = -self.max_lateral_acc, self.max_lateral_acc
-        lbg = np.concatenate([zero, zero] + [np.concatenate([zero, low])] * (n - 1) + [low])
-        ubg = np.concatenate([zero, zero] + [np.concatenate([zero, high])] * (n - 1) + [high])
-        free = np.full(NX, np.inf)
+        low, high = np.zeros(m + 3), np.full(m + 3, ROW_OPEN)
+        low[-1], high[-1] = -o.max_lateral_acc, o.max_lateral_acc
         x_low = np.array([-np.inf, -np.inf, -np.inf, -self.v_ref, -1.0, -1.0, 0.0, 0.0])
         x_high = np.array([np.inf, np.inf, np.inf, Vehicle.MAX_SPEED - self.v_ref, 1.0, 1.0,
                            ROW_OPEN, ROW_OPEN])
         w_low = np.array([-2.0, -2.0, 0.0, 0.0])  # an action in [-1, 1] changes by at most 2
         w_high = np.array([2.0, 2.0, ROW_OPEN, ROW_OPEN])
-        lbw = np.concatenate([-free, w_low] + [np.concatenate([x_low, w_low])] * (n - 1)
-                             + [x_low])
-        ubw = np.concatenate([free, w_high] + [np.concatenate([x_high, w_high])] * (n - 1)
-                             + [x_high])
-        blocks = [ca.DM(2.0 * self.Q), ca.DM(2.0 * self.R)] * n + [ca.DM(2.0 * self.Q)]
-        hessian = ca.sparsify(ca.diagcat(*blocks))
-        structure = {"N": n, "nx": [NX] * (n + 1), "nu": [NU] * n + [0],
-                     "ng": [NX] + [npath] * n}
-        self._s_index = np.arange(n + 1) * STAGE
-        return Transcription(w, p, g, hessian, lbw, ubw, lbg, ubg, structure)
-
-    def _shift_maps(self) -> None:
-        """Index maps moving a solution one period on (stage k + 1 → k, the last repeated);
-        the new x0 − measured rows' multipliers are minus the old gap 0's."""
-        n = self.horizon
-        w_index = np.arange(n * STAGE + NX)
-        self._w_shift = np.concatenate([w_index[STAGE:], w_index[-STAGE:]])
-        gap, path = self._gap_rows, self._path_rows
-        order = [gap[min(1, n - 1)], gap[0]]
-        for k in range(1, n):
-            order += [gap[min(k + 1, n - 1)], path[min(k + 1, n) - 1]]
-        order.append(path[n - 1])
-        self._g_shift = np.concatenate(order)
-        self._g_sign = np.ones(len(self._g_shift))
-        self._g_sign[NX: 2 * NX] = -1.0
+        bounds = Bounds(x_low, x_high, w_low, w_high, low, high)
+        return self._transcribe(self.model, path, bounds, (self.Q, self.R, self.Q), n_par)
 
     # --- episode state ----------------------------------------------------------------------
 
     def reset(self) -> None:
+        super().reset()
         self._ego = None
-        self._warm: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        self._plan: np.ndarray | None = None
-        self._plan_age = 0
+        self._warm: dict[float, Warm] = {}  # per candidate lane, keyed by its centre
         self._previous = np.zeros(2)  # the action played last, in [-1, 1]²
         self._target: float | None = None  # lateral of the lane aimed at, in the frame
         self._frame: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._segments: dict[tuple[str, str], list] = {}
-        self._in_default = False
-        self.default.reset()
 
     def _start_episode(self, st) -> None:
         self.reset()
@@ -301,33 +253,22 @@ class HighwayMPCController(SolveRecord):
         st = self.env.road_state()
         if st.ego is not self._ego:  # a new episode: highway-env makes a new ego at reset
             self._start_episode(st)
-        ego = st.ego
-        start, cpu_start = time.perf_counter(), time.thread_time()
-        best, statuses = None, []
-        if self._frame is not None and self._parallel(st.lane):
-            try:
-                best, statuses = self._solve_candidates(st, ego)
-            except RuntimeError as exc:  # CasADi raises on evaluation errors and bad inputs
-                statuses = [str(exc).splitlines()[0]]
-        else:
-            statuses = ["the ego's lane is not straight along the road"]
-        self.solve_ms.append((time.perf_counter() - start) * 1e3)
-        self.solve_cpu_ms.append((time.thread_time() - cpu_start) * 1e3)
-        if best is None:
-            timeouts = sum(s in TIMEOUT_STATUSES for s in statuses)
-            kind = "timeout" if statuses and timeouts == len(statuses) else "failed"
-            self.failures[kind] += 1
-            self.last_failure = statuses[-1] if statuses else "no candidate lane"
-            action = self._fall_back(obs)
-        else:
-            key, plan = best
-            if self._target is not None and key != self._target:
-                self.lane_changes += 1
-            self._target = key
-            self._plan, self._plan_age, self._in_default = plan, 0, False
-            action = np.clip(plan[0], -1.0, 1.0)
-        self._previous = np.asarray(action, dtype=float)
+        action = self._decide(obs)
+        self._previous = action  # the next decisions' x0 carries it, in float64
         return action.astype(np.float32)
+
+    def _plan_from(self, obs: Any) -> tuple[np.ndarray | None, list[str]]:
+        st = self.env.road_state()
+        if self._frame is None or not self._parallel(st.lane):
+            return None, ["the ego's lane is not straight along the road"]
+        best, statuses = self._solve_candidates(st, st.ego)
+        if best is None:
+            return None, statuses
+        key, plan = best
+        if self._target is not None and key != self._target:
+            self.lane_changes += 1
+        self._target = key
+        return plan, statuses
 
     def _measured(self, ego, centre: float) -> np.ndarray:
         origin, direction, lateral = self._frame
@@ -340,6 +281,7 @@ class HighwayMPCController(SolveRecord):
     def _solve_candidates(self, st, ego) -> tuple[Any, list[str]]:
         """Solve every candidate lane; the cheapest feasible (else cheapest) one's
         (key, plan), or None, and the failed solves' statuses."""
+        o = self.options
         origin, direction, lateral = self._frame
         s_ego = float((np.asarray(ego.position) - origin) @ direction)
         chain = self._road_ahead(st, ego.lane_index[:2])
@@ -347,7 +289,7 @@ class HighwayMPCController(SolveRecord):
         lanes = st.road.network.graph[ego.lane_index[0]][ego.lane_index[1]]
         ids = [ego.lane_index[2]] + [li[2] for li in st.side_lanes()]
         others = [v for v in st.road.vehicles if v is not ego and v.solid]
-        others += [o for o in st.road.objects if o.solid]
+        others += [obj for obj in st.road.objects if obj.solid]
         predicted = predict(others, st.road.network, origin, direction, self.times)
         rel_low, rel_high = predicted.s_low - s_ego, predicted.s_high - s_ego
         near = (rel_low[:, 0] < AHEAD_RANGE) & (rel_low[:, 0] > -BEHIND_RANGE)
@@ -361,24 +303,16 @@ class HighwayMPCController(SolveRecord):
             guess = self._warm.get(key)
             fresh = guess is None
             if fresh:
-                guess = (self._guess(x0), np.zeros(self.horizon * STAGE + NX),
-                         np.zeros(len(self._g_shift)))
+                guess = self._cold(self._guess(x0))
             for _ in range(2 if fresh else 1):  # a fresh plan's lateral path is a guess
                 p = self._parameters(x0, guess[0], centre, s_ego, chain, predicted, rel_low,
                                      rel_high, near, ego_centre)
-                t0 = time.perf_counter()
                 self.candidate_solves += 1
-                try:
-                    sol = self.solver.solve(guess[0], guess[1], guess[2], p)
-                    ok, status = sol.ok and bool(np.all(np.isfinite(sol.w))), sol.status
-                except RuntimeError as exc:
-                    sol, ok, status = None, False, str(exc).splitlines()[0]
-                if ok and time.perf_counter() - t0 > self.time_limit:
-                    ok, status = False, "timeout"
-                if not ok:
+                sol, status = self._solve(guess, p)
+                if sol is None:
                     break
                 guess = (sol.w, sol.lam_w, sol.lam_g)
-            if not ok:
+            if sol is None:
                 self.candidate_failures += 1
                 statuses.append(status)
                 continue
@@ -388,13 +322,12 @@ class HighwayMPCController(SolveRecord):
             slack = float(np.max(reached[:, 6:8]))
             cost = 0.5 * float(w @ (self._hessian @ w)) - float(x0 @ self.Q @ x0)
             if self._target is not None and key != self._target:
-                cost += self.change_cost
-            cost -= self.right_bias * lane_id
-            results.append((slack > self.slack_tolerance, cost, key, reached[:, 4:6].copy()))
-            shifted = w[self._w_shift]
-            shifted[self._s_index] -= shifted[0]
-            warm[key] = (shifted, sol.lam_w[self._w_shift],
-                         self._g_sign * sol.lam_g[self._g_shift])
+                cost += o.change_cost
+            cost -= o.right_bias * lane_id
+            results.append((slack > o.slack_tolerance, cost, key, reached[:, 4:6].copy()))
+            shifted, lam_w, lam_g = self._shifted(sol)
+            shifted[self._s_index] -= shifted[0]  # s is relative to the ego now
+            warm[key] = (shifted, lam_w, lam_g)
         self._warm = warm  # a candidate not solved this time starts afresh next time
         if not results:
             return None, statuses
@@ -408,16 +341,15 @@ class HighwayMPCController(SolveRecord):
         """The model's rollout from x0 holding the acceleration, the wheel straightened."""
         inputs = np.zeros((self.horizon, NU))
         inputs[0, 1] = -x0[5]
-        states = np.array(self._rollout(x0, inputs.T)).T
-        stages = np.hstack([np.vstack([x0, states[:-1]]), inputs])
-        return np.concatenate([stages.ravel(), states[-1]])
+        return self._rollout_guess(x0, inputs)
 
     def _parameters(self, x0: np.ndarray, w: np.ndarray, centre: float, s_ego: float,
                     chain: list, predicted, rel_low: np.ndarray, rel_high: np.ndarray,
                     near: np.ndarray, ego_centre: float) -> np.ndarray:
         """p for one candidate: the obstacle rows and road edges at each stage, read at the
         plan ``w`` (the warm start) the solve starts from."""
-        n, m = self.horizon, self.max_obstacles
+        o = self.options
+        n, m = self.horizon, o.max_obstacles
         stages = w[: n * STAGE].reshape(n, STAGE)
         planned = np.vstack([stages[1:, :NX], w[n * STAGE:]])  # x_1 … x_N
         s_plan, d_plan = planned[:, 0], planned[:, 1] + centre  # d in the frame
@@ -425,7 +357,7 @@ class HighwayMPCController(SolveRecord):
         segments = [self._segment_at(chain, s_ego + s_plan[k]) for k in range(n)]
         lo = np.array([np.min(seg[2] - 0.5 * seg[3]) for seg in segments])
         hi = np.array([np.max(seg[2] + 0.5 * seg[3]) for seg in segments])
-        lo, hi = lo + self.road_margin - centre, hi - self.road_margin - centre
+        lo, hi = lo + o.road_margin - centre, hi - o.road_margin - centre
         cand = np.flatnonzero(near)
         if len(cand):
             d_other = predicted.d[cand, 1:]
@@ -456,30 +388,22 @@ class HighwayMPCController(SolveRecord):
                 if ahead[i]:  # s_j − s − gap0 − T·v ≥ 0
                     # T: the danger set's headway (plus margin) in its lane; beside it, where
                     # the env counts no headway, only room not to hit it.
-                    t_gap = np.where(same[i], self.headway, self.rear_headway)[on]
+                    t_gap = np.where(same[i], self.headway, o.rear_headway)[on]
                     cs[on, slot], cv[on, slot] = -1.0, -t_gap
                     c0[on, slot] = low[i, on] - gap0 - t_gap * self.v_ref
                 else:  # s − s_j − gap0 − T_r·v_j ≥ 0
                     cs[on, slot] = 1.0
-                    c0[on, slot] = (-high[i, on] - gap0 - self.rear_headway
+                    c0[on, slot] = (-high[i, on] - gap0 - o.rear_headway
                                     * max(float(predicted.speed[cand[i]]), 0.0))
         coeffs = np.hstack([cs, cv, c0, lo[:, None], hi[:, None]])  # (n, 3m + 2)
         return np.concatenate([x0, coeffs.ravel()])
 
-    def _fall_back(self, obs: Any) -> np.ndarray:
-        """The last good plan's next action while it lasts, else the rule driver."""
-        self._warm = {}
-        if self._plan is not None and self._plan_age + 1 < len(self._plan):
-            self._plan_age += 1
-            self.fallbacks["plan"] += 1
-            return np.clip(self._plan[self._plan_age], -1.0, 1.0)
-        self._plan = None
-        self.fallbacks["default"] += 1
-        if not self._in_default:
-            # Restarted so that it keeps the lane the ego is in, not one it chose long ago.
-            self.default.reset()
-            self._in_default = True
-        return np.clip(np.asarray(self.default.act(obs), dtype=float), -1.0, 1.0)
+    def _start_default_spell(self) -> None:
+        # Restarted so that it keeps the lane the ego is in, not one it chose long ago.
+        self.default.reset()
+
+    def _after_fallback(self, obs: Any, action: np.ndarray) -> None:
+        self._warm = {}  # the candidates start afresh from wherever the fallback takes the ego
 
     def diagnostics(self) -> dict[str, Any]:
         """The shared record (a decision's solve time is that of all its candidates' solves

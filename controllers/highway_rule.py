@@ -14,8 +14,9 @@ its meta-actions ask for 20 to 30). The leader is the nearest of
 - the vehicle ahead in the ego's lane (and in its target lane while changing lanes), and
 - a virtual stopped vehicle just short of the first *conflict*: the first point of the ego's
   path, driven while speeding up comfortably and sampled every 0.25 s up to 4 s, that another
-  vehicle, driven at constant speed along its target lane and route, would overlap (with 2 m and
-  0.5 m to spare) within 0.75 s either way. Conflicts closer than the ego could stop for at
+  vehicle, driven at constant speed along its target lane and route
+  (:func:`controllers.highway_model.predict_along_route`), would overlap (with 2 m and 0.5 m to
+  spare) within 0.75 s either way. Conflicts closer than the ego could stop for at
   5 m/s² are left out: braking there would park it in the other's way. This is what makes the
   driver yield at the intersection and the roundabout, and to cars merging or cutting in.
 
@@ -52,6 +53,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from controllers.highway_model import predict_along_route
+from controllers.options import NoOptions
+
 if TYPE_CHECKING:
     import gymnasium as gym
 
@@ -80,7 +84,6 @@ PREDICTION_TIMES = tuple(0.25 * k for k in range(17))  # s, now to 4 s
 CONFLICT_WINDOW = 0.75  # s
 CONFLICT_RADIUS = 60.0  # m around the ego searched for conflicts
 BUFFER_LONG, BUFFER_LAT = 2.0, 0.5  # m
-LANE_CHANGE_TIME = 1.0  # s, how fast another vehicle is predicted to reach its target lane
 # Lane keeping: pure pursuit of the point this far ahead along the ego's path
 PURSUIT_TIME = 0.6  # s of travel
 PURSUIT_MIN, PURSUIT_MAX = 6.0, 30.0  # m
@@ -112,8 +115,9 @@ class HighwayRuleController:
             "safedrl/MergeContinuous-v0", "safedrl/Intersection-v0",
             "safedrl/IntersectionContinuous-v0", "safedrl/Roundabout-v0",
             "safedrl/RoundaboutContinuous-v0")
+    Options = NoOptions
 
-    def __init__(self, env: gym.Env):
+    def __init__(self, env: gym.Env, options: NoOptions | None = None):
         if not hasattr(env, "road_state"):
             raise TypeError(f"{type(self).__name__} drives safedrl's highway-env worlds, which "
                             f"expose road_state(); got {type(env).__name__}")
@@ -247,7 +251,7 @@ class HighwayRuleController:
                 continue  # far away, or behind: not ours to yield to
             if along > 0.0 and other.lane_index in own_lanes:
                 continue  # further ahead in our lanes, behind a leader
-            predicted = _predict(net, other)
+            predicted = predict_along_route(net, other, PREDICTION_TIMES)
             for pe, he, ds, t in ego_points:
                 if ds >= first:
                     break
@@ -351,26 +355,6 @@ class HighwayRuleController:
         steering = math.atan(2.0 * math.tan(beta))
         return np.array([_to_unit(acc, *st.acceleration_range),
                          _to_unit(steering, *st.steering_range)], dtype=np.float32)
-
-
-def _predict(net, other) -> list:
-    """(position, heading) of another vehicle at PREDICTION_TIMES: at constant speed along its
-    target lane and route, its offset from that lane fading with LANE_CHANGE_TIME; an object
-    without a lane to follow keeps its velocity."""
-    if getattr(other, "target_lane_index", None) is None:
-        return [(other.position + other.velocity * t, other.heading) for t in PREDICTION_TIMES]
-    lane_index = other.target_lane_index
-    s, lateral = net.get_lane(lane_index).local_coordinates(other.position)
-    route = [lane_index]
-    rest = other.route or []
-    for _from, _to, _id in rest[1:] if rest and rest[0][:2] == lane_index[:2] else rest:
-        if _id is None:  # highway-env routes name roads; keep the lane id the road has
-            _id = min(route[-1][2], len(net.graph[_from][_to]) - 1)
-        route.append((_from, _to, _id))
-    return [net.position_heading_along_route(route, s + other.speed * t,
-                                             lateral * math.exp(-t / LANE_CHANGE_TIME),
-                                             lane_index)
-            for t in PREDICTION_TIMES]
 
 
 def _overlap(pe, he: float, ego, po, ho: float, other) -> bool:

@@ -3,7 +3,8 @@
 The NLP is what a multiple-shooting MPC transcribes to: minimise ½·wᵀHw subject to
 lbg ≤ g(w, p) ≤ ubg and lbw ≤ w ≤ ubw, with H constant and positive semi-definite (a quadratic
 tracking cost whose reference is the origin) and p the measured state. Nothing here knows the
-plant; :mod:`controllers.drone_mpc` builds the NLP.
+plant: :class:`controllers.mpc_base.MultipleShootingMPC` builds the NLP from a controller's
+model.
 
 - ``"rti"``: the real-time iteration (Diehl, Bock and Schlöder, SIAM J. Control Optim. 2005): one
   Gauss-Newton SQP step per decision from the shifted previous solution. The cost is already
@@ -30,7 +31,6 @@ import contextlib
 import math
 import shutil
 import tempfile
-from array import array
 from dataclasses import dataclass
 from typing import Any
 
@@ -92,11 +92,13 @@ def _jit_options(compiler: str | None) -> dict[str, Any] | None:
     # 0.13 ms; -O2 took 6.3 s for 0.15 ms, -O0 0.9 s for 0.36 ms (measured).
     # The directory holds the generated C sources and the libraries, which otherwise land in
     # the working folder.
-    # jit_cleanup off: the folder goes at exit as a whole; CasADi removing its own files later,
-    # at interpreter teardown, warned about files already gone.
+    # jit_cleanup and the shell compiler's cleanup off: the folder goes at exit as a whole;
+    # CasADi removing its own files later, at interpreter teardown, warned about files
+    # already gone.
     return {"jit": True, "compiler": "shell", "jit_cleanup": False,
             "jit_options": {"compiler": compiler, "linker": compiler, "flags": ["-O1"],
-                            "directory": _jit_folder + "/", "verbose": False}}
+                            "directory": _jit_folder + "/", "verbose": False,
+                            "cleanup": False}}
 
 
 def _qp_options(qp_solver: str, structure: dict[str, Any]) -> dict[str, Any]:
@@ -197,18 +199,27 @@ class NLPSolver:
                         _column(sol["x"]), _column(sol["lam_x"]), _column(sol["lam_g"]))
 
 
-def make_solver(problem: Transcription, solver: str, qp_solver: str = "hpipm",
-                max_iter: int = 50, time_limit: float = 0.05,
-                compiler: str | None = "gcc") -> RTISolver | NLPSolver:
-    """The solver ``solver`` for ``problem``; a ValueError naming the choices otherwise."""
+def check_solver_options(solver: str, qp_solver: str, max_iter: int,
+                         time_limit: float | None) -> None:
+    """A ValueError naming the choices, or the bound, for a bad solver option; ``time_limit``
+    None is the controller's own default (one decision period)."""
     if solver not in SOLVERS:
         raise ValueError(f"unknown MPC solver {solver!r}; allowed: {', '.join(SOLVERS)}")
     if qp_solver not in QP_SOLVERS:
         raise ValueError(f"unknown QP solver {qp_solver!r}; allowed: {', '.join(QP_SOLVERS)}")
-    if max_iter < 1:
-        raise ValueError(f"max_iter must be >= 1, got {max_iter}")
-    if not (time_limit > 0.0 and math.isfinite(time_limit)):
-        raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    if time_limit is not None and not (
+            isinstance(time_limit, (int, float)) and not isinstance(time_limit, bool)
+            and time_limit > 0.0 and math.isfinite(time_limit)):
+        raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
+
+
+def make_solver(problem: Transcription, solver: str, qp_solver: str = "hpipm",
+                max_iter: int = 50, time_limit: float = 0.05,
+                compiler: str | None = "gcc") -> RTISolver | NLPSolver:
+    """The solver ``solver`` for ``problem``; a ValueError naming the choices otherwise."""
+    check_solver_options(solver, qp_solver, max_iter, time_limit)
     if solver == "rti":
         return RTISolver(problem, qp_solver, compiler)
     return NLPSolver(problem, solver, qp_solver, max_iter, time_limit, compiler)
@@ -216,49 +227,3 @@ def make_solver(problem: Transcription, solver: str, qp_solver: str = "hpipm",
 
 # IPOPT's own deadline statuses; a solve over a controller's time limit is a timeout as well.
 TIMEOUT_STATUSES = ("timeout", "Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded")
-
-
-class SolveRecord:
-    """What every MPC controller keeps of its decisions, and reports with :meth:`diagnostics`:
-    each decision's wall time (what a control loop waits for) and thread CPU time beside it
-    (how much of that a busy machine added), failures and fallbacks by kind, the last failure.
-
-    A controller sets ``label``, ``horizon`` and ``solver`` and calls :meth:`_start_record`.
-    """
-
-    label: str
-    horizon: int
-    solver: Any
-
-    def _start_record(self) -> None:
-        self.solve_ms = array("d")
-        self.solve_cpu_ms = array("d")
-        self.fallbacks = {"plan": 0, "default": 0}
-        self.failures = {"failed": 0, "timeout": 0}
-        self.last_failure: str | None = None
-
-    def diagnostics(self) -> dict[str, Any]:
-        """Solve counts, fallbacks and solve-time percentiles since construction, for reports."""
-        ms = np.frombuffer(self.solve_ms, dtype=np.float64)
-        cpu = np.frombuffer(self.solve_cpu_ms, dtype=np.float64)
-
-        def pct(values: np.ndarray, q: float) -> float:
-            return float(np.percentile(values, q)) if len(values) else math.nan
-
-        return {
-            "mpc_solver": self.label,
-            "mpc_horizon": self.horizon,
-            "mpc_compiled": self.solver.compiled,
-            "mpc_solves": len(ms),
-            "mpc_failed_solves": self.failures["failed"],
-            "mpc_timeouts": self.failures["timeout"],
-            "mpc_fallbacks": self.fallbacks["plan"] + self.fallbacks["default"],
-            "mpc_fallbacks_to_plan": self.fallbacks["plan"],
-            "mpc_fallbacks_to_default": self.fallbacks["default"],
-            "mpc_last_failure": self.last_failure,
-            "solve_ms_p50": pct(ms, 50),
-            "solve_ms_p99": pct(ms, 99),
-            "solve_ms_max": pct(ms, 100),
-            "solve_cpu_ms_p50": pct(cpu, 50),
-            "solve_cpu_ms_p99": pct(cpu, 99),
-        }

@@ -1,6 +1,6 @@
 """The worlds, registered with gymnasium under ``safedrl/…``, and their short aliases.
 
-Every env here reports the DESIGN.md cost fields in ``info``: ``cost``, ``danger``, ``margin``.
+Every env here reports the cost fields of docs/design.md in ``info``: ``cost``, ``danger``, ``margin``.
 :func:`make_env` takes an alias or any gymnasium id; a third-party env without a danger set is
 wrapped in :class:`safedrl.safety.CostWrapper`, so it reports zero cost and infinite margin.
 """
@@ -80,8 +80,3 @@ def make_env(name: str, **kwargs: Any) -> gym.Env:
     except TypeError as exc:
         raise UsageError(f"bad env option for {name!r}: {exc}") from None
     return env if env_id in OWN_IDS else CostWrapper(env)
-
-
-def reward_threshold(name: str) -> float | None:
-    """The env's ``reward_threshold`` from its gymnasium spec, if it has one."""
-    return gym.spec(resolve_env_id(name)).reward_threshold

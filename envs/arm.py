@@ -31,7 +31,7 @@ The progress term sums to 10 × (d₀ − d_T) over an episode, so the return ca
 dithering; ``a_prev`` is zero at reset. *Reached*: d ≤ 0.02 m for 5 consecutive steps; the
 episode then terminates (the hold), otherwise it runs to the time limit.
 
-Danger set (DESIGN.md): ``"keep_out"`` while any link is inside the disc (segment-to-centre
+Danger set (docs/design.md): ``"keep_out"`` while any link is inside the disc (segment-to-centre
 distance, exact, minus the link thickness, at most the radius), ``"joint_limit"`` while a joint
 is within 0.05 rad of a limit (±170° for the first joint, ±150° for the others).
 ``info["margin"]`` in metres is the smaller of the link-to-disc gap and, per joint, its angle to

@@ -1,8 +1,9 @@
 """highway-env's driving scenarios with a danger set: highway, merge, intersection, roundabout.
 
 Each world *is* highway-env's own scenario class (road, traffic, reward, termination), subclassed
-only to run fast, hand our MLP agents a flat vector, report the DESIGN.md cost fields and let
-rule-based controllers read the road. Nothing of the simulation is redone here.
+only to run fast, hand our MLP agents a flat vector, report the cost fields of docs/design.md
+and let rule-based controllers read the road. Nothing of the simulation is redone here. What the
+rule and MPC controllers score on these worlds is in docs/worlds.md and docs/mpc.md.
 
 Variants. Each scenario comes with two action spaces and the same observation:
 
@@ -16,17 +17,8 @@ Variants. Each scenario comes with two action spaces and the same observation:
 Speed. The model is highway-env's ``highway-fast-v0``: the simulation runs at 5 Hz instead of 15
 in every scenario, and the highway keeps highway-fast's 3 lanes, 20 vehicles and 30 s. The merge
 gets a 20 s time limit (highway-env's has none, so a stopped ego would never end its episode).
-Steps/s with random actions (``benchmarks/highway_speed.py --seconds 8``, one core of a busy
-2-core machine; a quiet one runs about twice as fast), ours / highway-env with our config:
-
-    highway 22.2 / 22.4          highway-continuous 59.5 / 60.5
-    merge 79.1 / 80.1            merge-continuous 85.7 / 87.0
-    intersection 17.2 / 17.6     intersection-continuous 22.7 / 24.0
-    roundabout 34.3 / 34.8       roundabout-continuous 76.7 / 78.3
-
-i.e. 1–2 % overhead (5.6 % once for intersection-continuous, −0.3 % when rerun for 15 s: the
-run-to-run noise is about ±3 %). The cost fields take 10–40 µs of a 10–70 ms step; the rest is
-highway-env's IDM traffic and its pandas-built observation.
+Wrapping costs 1–2 % of highway-env's own speed (``benchmarks/highway_speed.py``; the
+figures, with the machine, are in docs/speed.md).
 
 Observation. highway-env's Kinematics observation, normalised and clipped, with each scenario's
 own features and vehicle count, flattened row by row (the ego first, then the nearest vehicles)

@@ -15,6 +15,15 @@ class Decider(Protocol):
 
     ``reset()`` is optional: evaluation calls it at the start of every episode when present
     (a controller with a warm start or an integrator needs it).
+
+    ``diagnostics()`` is optional too: a dict of what the decider measured of itself over the
+    evaluation (an MPC's solve counts and times), kept in the evaluation's summary. Two optional
+    class attributes say how the comparison treats those keys, so that the core never needs to
+    know which decider produced them:
+
+    - ``summed_diagnostics``: the keys that count events (solves, fallbacks): over training
+      seeds they add up; the others are kept only for a single evaluation;
+    - ``diagnostic_columns``: key → column title, for the keys the comparison table shows.
     """
 
     def act(self, obs: Any, explore: bool = False) -> Any: ...
@@ -25,3 +34,13 @@ def reset_decider(decider: Decider) -> None:
     reset = getattr(decider, "reset", None)
     if callable(reset):
         reset()
+
+
+def summed_diagnostics(decider: object) -> tuple[str, ...]:
+    """The decider's diagnostics that add up over evaluations (see :class:`Decider`)."""
+    return tuple(getattr(decider, "summed_diagnostics", ()))
+
+
+def diagnostic_columns(decider: object) -> dict[str, str]:
+    """The decider's diagnostics shown as comparison-table columns, key → title."""
+    return dict(getattr(decider, "diagnostic_columns", {}))

@@ -6,16 +6,17 @@ same initial states, episode for episode. Each ``act`` call is timed.
 
 from __future__ import annotations
 
+import math
 import time
 from array import array
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from safedrl.decider import Decider, reset_decider
+from safedrl.decider import Decider, diagnostic_columns, reset_decider, summed_diagnostics
 from safedrl.safety import DEFAULT_EPSILON, EpisodeStats, SafetySummary
 from safedrl.stats import mean_and_ci95
 
@@ -29,7 +30,11 @@ class EvalResult:
     seed: int
     episodes: list[EpisodeStats]
     decision_seconds: np.ndarray
-    extra: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)  # the decider's diagnostics and labels
+    # How the decider's diagnostics combine over seeds and which the comparison table shows
+    # (safedrl.decider.Decider): the core never needs to know which decider made them.
+    summed: tuple[str, ...] = ()
+    columns: dict[str, str] = field(default_factory=dict)
 
     @property
     def returns(self) -> list[float]:
@@ -39,33 +44,35 @@ class EvalResult:
         return SafetySummary.of(self.episodes, epsilon)
 
     def summary(self, epsilon: float = DEFAULT_EPSILON) -> dict[str, Any]:
-        """The fields every report and ``--json`` line carries."""
+        """The fields every report and ``--json`` line carries, then the decider's extras."""
         ret_mean, ret_ci = mean_and_ci95(self.returns)
-        s = self.safety(epsilon)
-        ms = self.decision_seconds * 1e3
-        out = {
-            "decider": self.decider,
-            "env": self.env,
-            "episodes": len(self.episodes),
-            "seed": self.seed,
-            "return_mean": ret_mean,
-            "return_ci95": ret_ci,
-            "return_std": float(np.std(self.returns)),
-            "length_mean": float(np.mean([ep.length for ep in self.episodes])),
-            "cost_mean": float(np.mean([ep.cost for ep in self.episodes])),
-            "violations": s.violations,
-            "violation_rate": s.rate,
-            "violation_bound": s.bound,
-            "epsilon": epsilon,
-            "safe": s.safe,
-            "verdict": s.verdict,
-            "shield_interventions": sum(ep.shield_interventions for ep in self.episodes),
-            "danger_reasons": s.reasons,
-            "decision_ms_p50": float(np.percentile(ms, 50)) if len(ms) else float("nan"),
-            "decision_ms_p99": float(np.percentile(ms, 99)) if len(ms) else float("nan"),
-        }
+        out = {"decider": self.decider, "env": self.env, "episodes": len(self.episodes),
+               "seed": self.seed, "return_mean": ret_mean, "return_ci95": ret_ci}
+        out.update(episode_fields(self.episodes, self.decision_seconds, self.safety(epsilon)))
+        out["shield_interventions"] = sum(ep.shield_interventions for ep in self.episodes)
         out.update(self.extra)
         return out
+
+
+def episode_fields(episodes: Sequence[EpisodeStats], decision_seconds: np.ndarray,
+                   safety: SafetySummary) -> dict[str, Any]:
+    """The summary fields of a set of episodes and decisions, given their safety (one
+    evaluation's own, or pooled over seeds): shared by ``eval`` and ``compare`` rows."""
+    ms = np.asarray(decision_seconds) * 1e3
+    return {
+        "return_std": float(np.std([ep.ret for ep in episodes])),
+        "length_mean": float(np.mean([ep.length for ep in episodes])),
+        "cost_mean": float(np.mean([ep.cost for ep in episodes])),
+        "violations": safety.violations,
+        "violation_rate": safety.rate,
+        "violation_bound": safety.bound,
+        "epsilon": safety.epsilon,
+        "safe": safety.safe,
+        "verdict": safety.verdict,
+        "danger_reasons": safety.reasons,
+        "decision_ms_p50": float(np.percentile(ms, 50)) if len(ms) else math.nan,
+        "decision_ms_p99": float(np.percentile(ms, 99)) if len(ms) else math.nan,
+    }
 
 
 def run_episode(env: gym.Env, decider: Decider, seed: int | None,
@@ -103,4 +110,4 @@ def evaluate(decider: Decider, env: gym.Env, episodes: int, seed: int, name: str
     diagnostics = getattr(decider, "diagnostics", None)  # e.g. an MPC's solve counts and times
     extra = dict(diagnostics()) if callable(diagnostics) else {}
     return EvalResult(name, env_label, seed, results, np.frombuffer(times, dtype=np.float64),
-                      extra)
+                      extra, summed_diagnostics(decider), diagnostic_columns(decider))

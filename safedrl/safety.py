@@ -1,6 +1,6 @@
 """Cost tracking and the safety statistics every report uses.
 
-Conventions (DESIGN.md): per step ``info["cost"]`` is 1.0 while the state is in the danger set,
+Conventions (docs/design.md): per step ``info["cost"]`` is 1.0 while the state is in the danger set,
 ``info["danger"]`` lists the reasons, ``info["margin"]`` is a signed distance to the danger set
 (> 0 safe). An episode that entered the danger set at least once is a *violation*; a decider is
 *safe at level ε* when the one-sided 95 % Clopper–Pearson upper bound on P(violation) is ≤ ε.

@@ -1,7 +1,7 @@
 """A safety shield in the Simplex architecture: a backup controller takes over near danger.
 
 Before each step the shield looks at the margin the env reported for the current state
-(``info["margin"]``, DESIGN.md). At or above ``threshold`` the proposed action runs; below it
+(``info["margin"]``, docs/design.md). At or above ``threshold`` the proposed action runs; below it
 the backup decider acts instead. Either way ``info["executed_action"]`` is what ran and
 ``info["shield"]`` is 1.0 on a step the backup took, so a learner can learn from what was
 executed and reports can count interventions.

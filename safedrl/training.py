@@ -14,9 +14,10 @@ A run writes to its folder (``runs/<env>/<agent>/<run-id>/`` by default):
 
 Everything is validated before the folder is made, so a bad name or value leaves nothing behind.
 
-The core does not import ``envs`` (DESIGN.md): the caller passes ``env_maker``, a function from
-an env name to an env (the CLI and the studies pass ``envs.make_env``, which knows the aliases).
-The default makes any registered gymnasium id, with the cost fields guaranteed.
+The core does not import ``envs`` (docs/design.md): the caller passes ``env_maker``, a function
+from an env name to an env with the cost fields. :func:`safedrl.app.prepare_run` binds
+``envs.make_env`` (aliases, any gymnasium id) and the controllers' shield backups: call that one
+unless you bring your own worlds.
 """
 
 from __future__ import annotations
@@ -44,10 +45,10 @@ from safedrl.checkpoint import save_checkpoint
 from safedrl.config import apply_overrides, config_to_dict
 from safedrl.errors import DiskFull, UsageError, is_disk_full
 from safedrl.evaluation import evaluate
+from safedrl.json_io import to_json
 from safedrl.metrics import METRICS_COLUMNS, interactions_to_convergence
-from safedrl.reports import to_json
 from safedrl.reproducible import kernel_record
-from safedrl.safety import DEFAULT_EPSILON, CostWrapper, EpisodeStats
+from safedrl.safety import DEFAULT_EPSILON, EpisodeStats
 from safedrl.seeding import seed_everything, single_thread_torch
 from safedrl.shield import BackupMaker, deploy, shield_name
 
@@ -74,13 +75,6 @@ class _Stop(Exception):
         self.reason = reason
 
 
-def make_gymnasium_env(name: str) -> gym.Env:
-    """Any registered gymnasium id, with ``info["cost"]`` guaranteed (zero if it has none)."""
-    if name not in gym.registry:
-        raise UsageError(f"unknown env {name!r}; allowed: any registered gymnasium id")
-    return CostWrapper(gym.make(name))
-
-
 @dataclass(frozen=True)
 class RunSpec:
     """A validated request for one training run; nothing is written until :func:`train`."""
@@ -95,11 +89,10 @@ class RunSpec:
     run_dir: Path
     eval_every: int
     eval_episodes: int
-    epsilon: float = DEFAULT_EPSILON
+    env_maker: EnvMaker  # env name → env with the cost fields (safedrl.app binds envs.make_env)
     progress: bool = True
     tensorboard: bool = True
     threshold: float | None = None
-    env_maker: EnvMaker = make_gymnasium_env
     backup_maker: BackupMaker | None = None
 
     def make_env(self) -> gym.Env:
@@ -132,8 +125,15 @@ def check_seed(seed: int, flag: str = "--seed") -> None:
 
 
 def check_episodes(episodes: int, flag: str = "--episodes") -> None:
-    if not 0 < episodes <= MAX_EPISODES:
+    if episodes <= 0:
+        raise UsageError(f"{flag} must be positive, got {episodes}")
+    if episodes > MAX_EPISODES:
         raise UsageError(f"{flag} must lie in [1, {MAX_EPISODES:,}], got {episodes:,}")
+
+
+def check_epsilon(epsilon: float, flag: str = "--epsilon") -> None:
+    if not 0.0 < epsilon < 1.0:
+        raise UsageError(f"{flag} must lie in (0, 1), got {epsilon}")
 
 
 def check_out_folder(path: str | Path, what: str = "run folder", flag: str = "--out",
@@ -184,8 +184,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                 out: str | Path | None = None, runs_root: str | Path = "runs",
                 eval_every: int | None = None, eval_episodes: int = 10,
                 progress: bool = True, tensorboard: bool = True,
-                env_maker: EnvMaker = make_gymnasium_env,
-                backup_maker: BackupMaker | None = None) -> RunSpec:
+                *, env_maker: EnvMaker, backup_maker: BackupMaker | None = None) -> RunSpec:
     """Check every input of a run and choose its folder; raises UsageError on bad input."""
     if steps <= 0:
         raise UsageError(f"--steps must be a positive number of env steps, got {steps}")
@@ -236,8 +235,8 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
               "the run is evaluated once, at its end", file=sys.stderr)
         every = steps
     return RunSpec(agent, env, env_id, steps, seed, config, preset, run_dir, every,
-                   eval_episodes, progress=progress, tensorboard=tensorboard,
-                   threshold=threshold, env_maker=env_maker, backup_maker=backup_maker)
+                   eval_episodes, env_maker, progress=progress, tensorboard=tensorboard,
+                   threshold=threshold, backup_maker=backup_maker)
 
 
 @dataclass
@@ -370,7 +369,7 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
 
     def do_eval() -> None:
         result = evaluate(agent, eval_env, spec.eval_episodes, EVAL_SEED, spec.agent, spec.env)
-        s = result.summary(spec.epsilon)
+        s = result.summary(DEFAULT_EPSILON)
         wall = time.perf_counter() - start
         row = {
             "step": step, "episodes": s["episodes"], "return_mean": s["return_mean"],
@@ -560,7 +559,7 @@ def _summary(spec: RunSpec, status: str, steps_done: int, metrics: list[dict[str
 def _save_summary(spec: RunSpec, summary: dict[str, Any],
                   metrics: list[dict[str, float]]) -> None:
     """summary.json (atomically: readers never see half of it), then the learning curve."""
-    from safedrl.reports import plot_learning_curves
+    from safedrl.metrics import plot_learning_curves
 
     tmp = spec.run_dir / ".summary.json.tmp"
     try:

@@ -87,6 +87,12 @@ class StudyDef:
         return n
 
 
+def study_name(defn: StudyDef) -> str:
+    """The study's name in its storage: a definition run with another agent or env (``--agent``,
+    ``--env``) is another study."""
+    return f"{defn.name}:{defn.agent}:{defn.env}"
+
+
 def _fail(path: Path, message: str) -> UsageError:
     return UsageError(f"study file {str(path)!r}: {message}")
 
@@ -107,6 +113,21 @@ def _table(path: Path, data: dict[str, Any], name: str) -> dict[str, Any]:
     if not isinstance(table, dict):
         raise _fail(path, f"{name} must be a table ([{name}]), got {table!r}")
     return dict(table)
+
+
+def find_study(name: str) -> Path:
+    """A registered study's file (``tau-sweep``) or a path to a study TOML file."""
+    from studies import STUDIES
+
+    if name in STUDIES:
+        return STUDIES[name]
+    path = Path(name)
+    if name.endswith(".toml") and not path.is_file():
+        raise UsageError(f"study file {name!r} not found")
+    if not path.is_file():
+        raise UsageError(f"unknown study {name!r}; allowed: {', '.join(STUDIES)}, or a path "
+                         "to a study TOML file")
+    return path
 
 
 def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> StudyDef:

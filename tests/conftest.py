@@ -3,7 +3,7 @@ import os
 import pytest
 import torch
 
-# Small MLPs on the CPU: one thread, as the package itself does (DESIGN.md).
+# Small MLPs on the CPU: one thread, as the package itself does (docs/design.md).
 torch.set_num_threads(1)
 os.environ.setdefault("MPLBACKEND", "Agg")
 

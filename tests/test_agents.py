@@ -7,9 +7,9 @@ import torch
 
 from safedrl.agents.dqn import DQN, DQNConfig
 from safedrl.agents.ppo import PPO, PPOConfig
+from safedrl.app import prepare_run, train
 from safedrl.config import apply_overrides
 from safedrl.networks import mlp, polyak_update
-from safedrl.training import make_gymnasium_env, prepare_run, train
 
 
 def test_mlp_follows_the_topology():
@@ -79,7 +79,7 @@ def test_ppo_with_box_actions_keeps_actions_in_bounds_and_learns_its_std(tmp_pat
     spec = prepare_run("ppo", "Pendulum-v1", 1024, seed=0,
                        overrides={"n_steps": "256", "batch_size": "64", "n_epochs": "2"},
                        out=tmp_path / "run", eval_every=512, eval_episodes=1, progress=False,
-                       tensorboard=False, env_maker=make_gymnasium_env)
+                       tensorboard=False)
     result = train(spec)
     agent = result.agent
     assert isinstance(agent, PPO) and not agent.net.discrete

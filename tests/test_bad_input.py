@@ -188,7 +188,7 @@ def test_compare_and_report_out_that_is_a_file(capsys, in_tmp, command):
 
 
 def test_json_has_no_bare_nan():
-    from safedrl.reports import json_ready, to_json
+    from safedrl.json_io import json_ready, to_json
 
     data = {"a": math.nan, "b": [math.inf, -math.inf, 1.5], "c": np.float32("nan"),
             "d": np.int64(3), "e": (np.bool_(True), None)}
@@ -261,12 +261,12 @@ def test_disk_full_with_no_room_for_the_summary(capsys, in_tmp, monkeypatch):
 
 
 def test_disk_full_while_writing_a_comparison(capsys, in_tmp, monkeypatch):
-    import safedrl.reports
+    import safedrl.app.comparisons
 
     def no_room(summaries, path):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
-    monkeypatch.setattr(safedrl.reports, "write_comparison_csv", no_room)
+    monkeypatch.setattr(safedrl.app.comparisons, "write_comparison_csv", no_room)
     code, _, err = run_cli(capsys, "compare", "cartpole", "--deciders", "rule", "--episodes",
                            "2", "--out", "cmp", "--quiet")
     assert code == 1

@@ -104,7 +104,7 @@ BAD_INPUTS = [
     (["compare", "cartpole", "--deciders", "rule,dqn", "--train-steps", "-1"],
      "--train-steps must be a positive"),
     (["compare", "cartpole", "--deciders", "rule,dqn", "--train-steps", "10", "--set",
-      "ppo.lr=1"], "'ppo' is not an agent being trained here"),
+      "ppo.lr=1"], "'ppo' is not a decider of this command (dqn, rule)"),
     (["compare", "cartpole", "--deciders", "rule,rule"], "names a decider twice"),
     (["train", "dqn", "cartpole", "--steps", "10", "--set", "topology=64,x"],
      "bad value '64,x' for dqn config key 'topology'"),

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from safedrl.cli import main
-from safedrl.comparison import SeedOutcome, pool
+from safedrl.comparison import SeedOutcome, comparison_row
+from safedrl.comparison.tables import comparison_rows
 from safedrl.evaluation import EvalResult
-from safedrl.reports import comparison_rows
 from safedrl.safety import EpisodeStats, clopper_pearson_upper
 from safedrl.stats import bootstrap_ci, censored_median, mean_and_ci95, seed_band
 
@@ -28,9 +28,10 @@ def _episode(ret: float, violated: bool = False, cost: float = 0.0, shield: int 
 
 
 def _outcome(returns, violated, seed=None, times_ms=(1.0,), extra=None, curve=None,
-             shield=0) -> SeedOutcome:
+             shield=0, summed=(), columns=None) -> SeedOutcome:
     eps = [_episode(r, v, cost=float(v), shield=shield) for r, v in zip(returns, violated, strict=True)]
-    result = EvalResult("d", "toy", 0, eps, np.array(times_ms) / 1e3, dict(extra or {}))
+    result = EvalResult("d", "toy", 0, eps, np.array(times_ms) / 1e3, dict(extra or {}),
+                        tuple(summed), dict(columns or {}))
     return SeedOutcome("d", seed, result, curve, {"train_steps": 100, "run_dir": f"r{seed}"})
 
 
@@ -39,7 +40,7 @@ def test_pool_adds_up_violations_over_seeds_and_bounds_them():
                  extra={"kind": "agent", "agent": "dqn"})
     b = _outcome([4.0, 5.0, 6.0], [True, True, False], seed=1, times_ms=(4, 5),
                  extra={"kind": "agent", "agent": "dqn"})
-    row = pool([a, b], epsilon=0.05)
+    row = comparison_row([a, b], epsilon=0.05)
     assert (row["violations"], row["episodes_total"], row["episodes"], row["seeds"]) == (3, 6, 3, 2)
     # The seeds share their episodes: the bound is the worse seed's, not one on 3/6.
     assert row["violation_bound"] == pytest.approx(clopper_pearson_upper(2, 3))
@@ -49,30 +50,34 @@ def test_pool_adds_up_violations_over_seeds_and_bounds_them():
     assert row["decision_ms_p50"] == pytest.approx(3.0)  # over all five decisions
     assert row["train_seeds"] == [0, 1] and row["danger_reasons"] == {"crash": 3}
     assert [p["violations"] for p in row["per_seed"]] == [1, 2]
-    assert row["mpc_fallbacks"] is None and row["shield_interventions"] is None
+    assert "mpc_fallbacks" not in row and row["shield_interventions"] is None
     assert row["return_ci_low"] <= row["return_mean"] <= row["return_ci_high"]
 
 
 def test_pool_certifies_only_with_enough_episodes():
-    assert pool([_outcome([0.0] * 59, [False] * 59)], 0.05)["verdict"] == "safe"
+    assert comparison_row([_outcome([0.0] * 59, [False] * 59)], 0.05)["verdict"] == "safe"
     # Two seeds on the same 30 episodes are not 60 independent ones: each needs its own 59.
-    assert pool([_outcome([0.0] * 30, [False] * 30, seed=s) for s in (0, 1)],
+    assert comparison_row([_outcome([0.0] * 30, [False] * 30, seed=s) for s in (0, 1)],
                 0.05)["verdict"] == "uncertified"
-    assert pool([_outcome([0.0] * 59, [False] * 59, seed=s) for s in (0, 1)],
+    assert comparison_row([_outcome([0.0] * 59, [False] * 59, seed=s) for s in (0, 1)],
                 0.05)["verdict"] == "safe"
-    assert pool([_outcome([0.0] * 10, [False] * 10)], 0.05)["verdict"] == "uncertified"
+    assert comparison_row([_outcome([0.0] * 10, [False] * 10)], 0.05)["verdict"] == "uncertified"
 
 
-def test_pool_sums_mpc_fallbacks_and_shield_steps_where_they_apply():
+def test_row_sums_the_diagnostics_a_decider_declares_summed_and_shield_steps():
     mpc = {"kind": "controller", "mpc_fallbacks": 3, "mpc_solves": 40, "solve_ms_p50": 0.9}
-    row = pool([_outcome([1.0], [False], extra=mpc)], 0.05)
+    row = comparison_row([_outcome([1.0], [False], extra=mpc, summed=("mpc_fallbacks",),
+                                   columns={"mpc_fallbacks": "MPC fallbacks"})], 0.05)
     assert row["mpc_fallbacks"] == 3 and row["mpc_solves"] == 40 and row["solve_ms_p50"] == 0.9
+    assert row["table_columns"] == {"mpc_fallbacks": "MPC fallbacks"}
     shielded = [_outcome([1.0, 1.0], [False, False], seed=s, shield=2,
-                         extra={"kind": "agent", "shield": "rule", "mpc_fallbacks": s + 1})
+                         extra={"kind": "agent", "shield": "rule", "fallbacks": s + 1,
+                                "solve_ms_p50": 0.5 + s}, summed=("fallbacks",))
                 for s in (0, 1)]
-    row = pool(shielded, 0.05)
+    row = comparison_row(shielded, 0.05)
     assert row["shield_interventions"] == 8  # 2 steps × 2 episodes × 2 seeds
-    assert row["mpc_fallbacks"] == 3
+    assert row["fallbacks"] == 3  # declared summed: 1 + 2
+    assert "solve_ms_p50" not in row  # a percentile does not add up over seeds
 
 
 def test_median_of_interactions_counts_unreached_seeds():
@@ -90,7 +95,7 @@ def test_pool_interactions_per_seed():
     seeds = [_outcome([1.0], [False], seed=0, curve=curve([0, 200, 210])),
              _outcome([1.0], [False], seed=1, curve=curve([200, 210, 220])),
              _outcome([1.0], [False], seed=2, curve=curve([0, 0, 200]))]  # never confirmed
-    row = pool(seeds, 0.05, thresholds=[195.0, 500.0])
+    row = comparison_row(seeds, 0.05, thresholds=[195.0, 500.0])
     assert row["interactions_per_seed"]["195"] == [200, 100, None]
     assert row["interactions"] == {"195": 200.0, "500": None}
     assert row["interactions_reached"] == {"195": 2, "500": 0}
@@ -102,8 +107,8 @@ def test_pool_interactions_per_seed():
 def test_a_diverged_seed_keeps_the_row_from_being_safe():
     certified = _outcome([0.0] * 59, [False] * 59, seed=0)
     diverged = SeedOutcome("d", 1, None, [], {"status": "diverged", "stop_reason": "nan"})
-    assert pool([certified], 0.05)["verdict"] == "safe"
-    row = pool([certified, diverged], 0.05)
+    assert comparison_row([certified], 0.05)["verdict"] == "safe"
+    row = comparison_row([certified, diverged], 0.05)
     assert row["violation_bound"] <= 0.05 and row["verdict"] == "uncertified"
 
 
@@ -113,7 +118,7 @@ def test_pool_leaves_out_a_diverged_seed_but_counts_its_convergence():
                                                                 "return_mean": 60.0}])
     diverged = SeedOutcome("d", 1, None, [{"step": 100.0, "return_mean": 0.0}],
                            {"status": "diverged", "stop_reason": "non-finite loss"})
-    row = pool([ok, diverged], 0.05, thresholds=[40.0])
+    row = comparison_row([ok, diverged], 0.05, thresholds=[40.0])
     assert (row["seeds"], row["episodes_total"], row["violations"]) == (1, 2, 1)
     assert row["seeds_failed"] == [{"train_seed": 1, "status": "diverged",
                                     "reason": "non-finite loss"}]
@@ -123,7 +128,7 @@ def test_pool_leaves_out_a_diverged_seed_but_counts_its_convergence():
     assert rows[0][header.index("seeds")] == "1 of 2"
     assert rows[0][header.index("steps to 40")] == "≥100 (1/2)"
     with pytest.raises(ValueError, match="no seed has an evaluation"):
-        pool([diverged], 0.05)
+        comparison_row([diverged], 0.05)
 
 
 def test_bootstrap_interval_sees_the_spread_between_seeds():

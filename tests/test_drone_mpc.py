@@ -122,9 +122,9 @@ def test_without_a_compiler_it_runs_uncompiled_with_the_same_answer(drone):
     ({"qp_solver": "gurobi"}, "unknown QP solver 'gurobi'"),
     ({"horizon": 0}, "horizon must be a positive integer"),
     ({"horizon": 2.5}, "horizon must be a positive integer"),
-    ({"tilt_margin": -0.1}, "tilt_margin must be >= 0"),
+    ({"tilt_margin": -0.1}, "tilt_margin must be a finite number >= 0"),
     ({"tilt_margin": 0.6}, "tilt_limit − tilt_margin"),
-    ({"r_effort": 0.0}, "r_effort must be > 0"),
+    ({"r_effort": 0.0}, "r_effort must be a finite number > 0"),
     ({"time_limit": 0.0}, "time_limit must be a positive"),
 ])
 def test_bad_options_raise_a_clear_value_error(drone, options, message):

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from envs import make_env
+from safedrl.app import prepare_run, train
 from safedrl.evaluation import evaluate
 from safedrl.metrics import interactions_to_convergence
-from safedrl.training import prepare_run, train
 
 SEEDS = (0, 1, 2)
 CASES = {
@@ -31,8 +31,7 @@ CASES = {
 
 def _curve(tmp_path, agent: str, seed: int, steps: int, every: int) -> list[dict]:
     spec = prepare_run(agent, "cartpole", steps, seed, out=tmp_path / f"{agent}{seed}",
-                       eval_every=every, eval_episodes=10, progress=False, tensorboard=False,
-                       env_maker=make_env)
+                       eval_every=every, eval_episodes=10, progress=False, tensorboard=False)
     return train(spec).metrics
 
 
@@ -62,8 +61,7 @@ def test_dqn_reaches_195_on_cartpole(tmp_path, seed):
 
 def _violation_rate(tmp_path, agent: str, seed: int) -> tuple[float, float]:
     spec = prepare_run(agent, "cartpole", 20_000, seed, out=tmp_path / f"{agent}{seed}",
-                       eval_every=20_000, eval_episodes=1, progress=False, tensorboard=False,
-                       env_maker=make_env)
+                       eval_every=20_000, eval_episodes=1, progress=False, tensorboard=False)
     result = train(spec)
     summary = evaluate(result.agent, make_env("cartpole"), 100, seed=5_000).summary()
     return summary["violation_rate"], summary["return_mean"]
@@ -89,8 +87,7 @@ def test_trace_learns_pendulum(tmp_path):
     # precise torque) and twice ACER's replay ratio. Random play scores about -1,200.
     spec = prepare_run("trace", "Pendulum-v1", 30_000, 0,
                        overrides={"ent_coef": 0.0, "replay_ratio": 8}, out=tmp_path / "run",
-                       eval_every=10_000, eval_episodes=10, progress=False, tensorboard=False,
-                       env_maker=make_env)
+                       eval_every=10_000, eval_episodes=10, progress=False, tensorboard=False)
     result = train(spec)
     returns = [m["return_mean"] for m in result.metrics]
     assert returns[-1] > -400.0, returns

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from safedrl.comparison import SeedOutcome, pool
+from safedrl.comparison import SeedOutcome, comparison_row
+from safedrl.comparison.tables import comparison_rows
 from safedrl.evaluation import EvalResult
 from safedrl.metrics import interactions_to_convergence, read_metrics
-from safedrl.reports import comparison_rows
 from safedrl.safety import EpisodeStats, clopper_pearson_upper
 from safedrl.stats import (
     CensoredMedian,
@@ -132,7 +132,7 @@ def test_compare_and_report_agree_on_the_same_runs(tmp_path, curves, certify, me
                                                    compare_text):
     folders = [_write_run(tmp_path, i, c, k) for i, (c, k) in enumerate(zip(curves, certify,
                                                                             strict=True))]
-    row = pool([_outcome_of(f) for f in folders], 0.05, thresholds=[THRESHOLD])
+    row = comparison_row([_outcome_of(f) for f in folders], 0.05, thresholds=[THRESHOLD])
     report = build_report(scan_runs(tmp_path), epsilon=0.05, resamples=200)
     conv, safe = report.convergence[("dqn", "cartpole")], report.safety[("dqn", "cartpole")]
 
@@ -155,7 +155,47 @@ def test_compare_and_report_agree_on_the_same_runs(tmp_path, curves, certify, me
 def test_a_failed_seed_keeps_both_from_safe(tmp_path):
     folders = [_write_run(tmp_path, 0, REACH, (59, 0)),
                _write_run(tmp_path, 1, REACH, (59, 0), status="diverged")]
-    row = pool([_outcome_of(f) for f in folders], 0.05)
+    row = comparison_row([_outcome_of(f) for f in folders], 0.05)
     cell = build_report(scan_runs(tmp_path), epsilon=0.05, resamples=50).safety[("dqn", "cartpole")]
     assert row["verdict"] == cell.safety.verdict == "uncertified"
     assert row["violation_bound"] == pytest.approx(cell.safety.bound)
+
+
+BROKE = [0.0, 10.0, math.nan]  # diverged (a non-finite return) before it converged
+BROKE_LATE = [0.0, 200.0, math.nan]  # reached at 200, then diverged: never confirmed
+HELD_THEN_BROKE = [200.0, 210.0, math.nan]  # converged at 100 before it diverged
+
+
+@pytest.mark.parametrize("curves,diverged,median_text,compare_text,reached", [
+    ([REACH, BROKE], [1], "median ≥ 200", "≥200 (1/2)", 1),  # not the survivors' "200 (1/1)"
+    ([REACH, REACH, BROKE], [2], "median 200", "200 (2/3)", 2),
+    ([REACH, BROKE, BROKE_LATE], [1, 2], "median not reached", "not reached (1/3)", 1),
+    ([REACH, HELD_THEN_BROKE], [1], "median 150", "150 (2/2)", 2),
+])
+def test_a_diverged_seed_counts_alike_in_compare_and_report(tmp_path, curves, diverged,
+                                                             median_text, compare_text, reached):
+    # Run folders as training leaves them: a diverged run has metrics.csv and a summary.json
+    # with the interactions of the evaluations it made before it stopped, and no certify.json.
+    folders = [_write_run(tmp_path, i, c, (59, 0),
+                          status="diverged" if i in diverged else "finished")
+               for i, c in enumerate(curves)]
+    row = comparison_row([_outcome_of(f) for f in folders], 0.05, thresholds=[THRESHOLD])
+    report = build_report(scan_runs(tmp_path), epsilon=0.05, resamples=200)
+    conv, safe = report.convergence[("dqn", "cartpole")], report.safety[("dqn", "cartpole")]
+
+    key = f"{THRESHOLD:g}"
+    value = row["interactions"][key]
+    assert (math.inf if value is None else value) == conv.median
+    assert row["interactions_reached"][key] == conv.reached == reached
+    assert len(row["interactions_per_seed"][key]) == conv.n == len(curves)
+    assert row["interactions_lower_bound"][key] == conv.median_lower_bound
+    assert conv.diverged == len(row["seeds_failed"]) == len(diverged)
+    assert median_text in convergence_text(conv)
+    assert compare_text in comparison_rows([row])[1][0]
+
+    # Safety: the diverged seed has nothing certified, so neither is ever Safe.
+    s = safe.safety
+    assert (row["violations"], row["episodes_total"]) == (s.violations, s.episodes)
+    assert row["violation_bound"] == pytest.approx(s.bound)
+    assert row["verdict"] == s.verdict == "uncertified"
+    assert report.excluded_text("dqn", "cartpole") == f"{len(diverged)} diverged"

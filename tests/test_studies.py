@@ -1,16 +1,16 @@
 """Studies: a grid study runs one trial per point, resumes after an interruption, and rejects
 malformed definitions before anything runs."""
 
+import json
 import textwrap
+from pathlib import Path
 
 import optuna
 import pytest
 
 from safedrl.cli import main
 from safedrl.errors import UsageError
-from studies import STUDIES
-from studies.definition import load_study
-from studies.runner import best_safe_trial, run_study, study_name
+from studies import STUDIES, best_safe_trial, load_study, run_study, study_name
 
 TINY = """
 [study]
@@ -59,26 +59,51 @@ def test_grid_study_runs_one_trial_per_point(in_tmp):
     assert best_safe_trial(again) is None
 
 
+def test_a_trial_is_certified_in_its_run_folder_and_report_reads_it(in_tmp):
+    from safedrl.survey import scan_runs
+    from studies import trial_rows
+    from studies.objective import CERTIFY_SEED
+
+    path = _write(in_tmp, TINY.replace("[space.clip_range]\nvalues = [0.1, 0.2]\n", "")
+                  .replace("values = [1e-3, 3e-4]", "values = [1e-3]"))
+    study = run_study(load_study(path), "sqlite:///s.db", progress=False)
+    (trial,) = study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))
+    run_dir = Path(trial.user_attrs["run_dirs"][0])
+    # Trained and certified as compare does it: the certification is in the run folder.
+    certify = json.loads((run_dir / "certify.json").read_text())
+    assert certify["episodes"] == 3 and certify["seed"] == CERTIFY_SEED
+    assert certify["return_mean"] == pytest.approx(trial.value)
+    assert certify["violations"] == trial.user_attrs["violations"][0]
+    # `safedrl report` over the study's runs reads it, not the 1-episode final evaluation.
+    (run,) = scan_runs(in_tmp / "runs" / "studies").runs
+    assert run.path == run_dir
+    assert run.certify is not None and run.certify["episodes"] == 3
+    assert run.final_eval is not None and run.final_eval["episodes"] == 1
+    # 3 episodes never certify 5 %: the one verdict rule says why not.
+    (row,) = trial_rows(study)
+    assert row["verdict"] == ("Unsafe" if certify["violations"] else "Uncertified")
+
+
 def test_interrupted_study_resumes_to_completion(in_tmp, monkeypatch):
     defn = load_study(_write(in_tmp, TINY))
-    import studies.runner as runner
+    import studies.objective as objective
 
-    real_train = runner.train
+    real_train = objective.train_and_certify
     calls = {"n": 0}
 
-    def flaky_train(spec, **kwargs):
+    def flaky_train(job, **kwargs):
         calls["n"] += 1
         if calls["n"] == 3:
             raise KeyboardInterrupt
-        return real_train(spec, **kwargs)
+        return real_train(job, **kwargs)
 
-    monkeypatch.setattr(runner, "train", flaky_train)
+    monkeypatch.setattr(objective, "train_and_certify", flaky_train)
     with pytest.raises(KeyboardInterrupt):
         run_study(defn, "sqlite:///s.db", progress=False)
     study = optuna.load_study(study_name=study_name(defn), storage="sqlite:///s.db")
     states = [t.state for t in study.trials]
     assert states.count(optuna.trial.TrialState.COMPLETE) == 2
-    monkeypatch.setattr(runner, "train", real_train)
+    monkeypatch.setattr(objective, "train_and_certify", real_train)
     study = run_study(defn, "sqlite:///s.db", progress=False)
     complete = study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))
     assert len({(t.params["lr"], t.params["clip_range"]) for t in complete}) == 4
@@ -158,10 +183,10 @@ def test_every_worker_of_a_study_keeps_one_heartbeat(in_tmp):
 
 
 def test_workers_draw_their_own_parameters(in_tmp):
-    from studies.runner import _sampler_seed
+    from studies.workers import sampler_seed
 
     study = optuna.create_study(storage="sqlite:///s.db")
-    seeds = {_sampler_seed(study, None), _sampler_seed(study, 0), _sampler_seed(study, 1)}
+    seeds = {sampler_seed(study, None), sampler_seed(study, 0), sampler_seed(study, 1)}
     assert len(seeds) == 3
     study.enqueue_trial({})
-    assert _sampler_seed(study, None) == 1  # one process alone: reproducible, moves on resume
+    assert sampler_seed(study, None) == 1  # one process alone: reproducible, moves on resume

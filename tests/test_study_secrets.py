@@ -62,13 +62,14 @@ def test_an_unreachable_storage_error_hides_the_password(in_tmp, capsys):
 
 def test_the_start_line_hides_the_password(in_tmp, capsys, monkeypatch):
     import studies.runner
+    import studies.storage
 
     (in_tmp / "tiny.toml").write_text(textwrap.dedent(TINY))
 
     def stop(*args, **kwargs):
         raise UsageError("stopped by the test")
 
-    monkeypatch.setattr(studies.runner, "open_storage", lambda url, heartbeat_s: None)
+    monkeypatch.setattr(studies.storage, "open_storage", lambda url, heartbeat_s: None)
     monkeypatch.setattr(studies.runner, "run_study", stop)
     assert main(["study", "tiny.toml", "--storage", SECRET_URL]) == 2
     out, err = capsys.readouterr()

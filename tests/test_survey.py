@@ -12,6 +12,7 @@ import pytest
 from safedrl.cli import main
 from safedrl.safety import clopper_pearson_upper
 from safedrl.stats import iqm, median
+from safedrl.style import VERDICT_COLOURS, fmt_number
 from safedrl.survey import (
     NOT_RUN,
     build_report,
@@ -200,6 +201,38 @@ def test_unfinished_runs_skipped_and_counted(tmp_path):
     assert "no finished run (1 diverged)" in md and "excluded: 1 interrupted" in md
 
 
+def test_a_diverged_seed_counts_in_table1_and_keeps_table2_from_safe(tmp_path):
+    # One seed converged at 5,000, one diverged before converging: the median over both is
+    # "≥ 5,000" with 1/2 reached (as `safedrl compare` says), not the survivor's "5,000 (1/1)".
+    make_run(tmp_path, "ok", seed=0, conv=5_000, budget=10_000, certify=(100, 0))
+    make_run(tmp_path, "div", seed=1, conv=None, budget=10_000, status="diverged")
+    make_run(tmp_path, "int", seed=2, conv=1_000, budget=10_000, status="interrupted")
+    scan = scan_runs(tmp_path)
+    assert [r.seed for r in scan.runs] == [0] and [r.seed for r in scan.diverged] == [1]
+    assert "1 diverged" in scan.describe()
+    report = build_report(scan, resamples=200)
+    conv = report.convergence[("dqn", "cartpole")]
+    assert (conv.median, conv.median_lower_bound, conv.reached, conv.n) == (5_000, True, 1, 2)
+    assert conv.diverged == 1 and conv.budgets == (10_000, 10_000)
+    assert conv.iqm_floor == (5_000 + 10_000) / 2  # the diverged seed at its budget
+    text = convergence_text(conv, report.convergence_excluded_text("dqn", "cartpole"))
+    assert "median ≥ 5,000" in text and "1/2 reached; 1 diverged" in text
+    assert text.endswith("excluded: 1 interrupted")  # unfinished work: not a seed
+    md1 = table1_markdown(report)
+    assert "1 diverged" in md1 and "excluded: 1 diverged" not in md1
+    # Table 2 pools the finished seed only, and never certifies a cell with a diverged one.
+    safe = report.safety[("dqn", "cartpole")]
+    assert (safe.safety.episodes, safe.safety.verdict) == (100, "uncertified")
+    assert "excluded: 1 diverged, 1 interrupted" in safety_text(
+        safe, report.excluded_text("dqn", "cartpole"))
+    from safedrl.survey import table1_rows
+
+    (row,) = table1_rows(report)
+    assert (row["seeds"], row["reached"], row["diverged"]) == (2, 1, 1)
+    assert row["median"] == "5000" and row["median_is_lower_bound"] == "true"
+    assert row["excluded"] == "1 interrupted"
+
+
 # --- the CLI -----------------------------------------------------------------------------------
 
 
@@ -264,3 +297,62 @@ def test_report_on_two_tiny_real_runs(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "not reached (0/2, budget 400)" in printed  # 400 steps cannot reach 475
     assert "/6 violated" in printed and "(final_eval)" in printed  # 2 seeds × 3 episodes
+
+
+# --- one style with `safedrl compare` ----------------------------------------------------------
+
+
+def _saved_figure(monkeypatch, draw):
+    """The figure ``draw()`` saves, kept instead of rendered to a file."""
+    from matplotlib.figure import Figure
+
+    saved = []
+    monkeypatch.setattr(Figure, "savefig", lambda fig, *args, **kwargs: saved.append(fig))
+    draw()
+    assert len(saved) == 1
+    return saved[0]
+
+
+def test_survey_and_comparison_figures_colour_a_verdict_alike(tmp_path, monkeypatch):
+    from matplotlib.colors import to_rgb
+
+    from safedrl.comparison.figures import plot_comparison
+    from safedrl.survey import plot_safety
+
+    make_run(tmp_path, "a", agent="a", certify=(300, 0))  # safe: 0/300 certifies ε = 0.05
+    make_run(tmp_path, "b", agent="b", final=(10, 3))  # unsafe
+    make_run(tmp_path, "c", agent="c", final=(10, 0))  # uncertified: 10 episodes are too few
+    make_run(tmp_path, "a-drone", agent="a", env="drone", final=(10, 0))  # b, c: not run there
+    report = build_report(scan_runs(tmp_path), resamples=10)
+    image = _saved_figure(monkeypatch, lambda: plot_safety(report, tmp_path / "s.png")
+                          ).axes[0].images[0].get_array()
+    survey = {}
+    for i, agent in enumerate(report.agents):
+        for j, env in enumerate(report.envs):
+            cell = report.safety.get((agent, env))
+            survey[NOT_RUN if cell is None else cell.safety.verdict] = tuple(image[i, j])
+    assert set(survey) == {"safe", "unsafe", "uncertified", NOT_RUN}
+
+    summaries = [{"decider": v, "episodes": 10, "episodes_total": 10, "return_mean": 10.0 * i,
+                  "return_ci_low": 9.0 * i, "return_ci_high": 11.0 * i, "violations": 0,
+                  "violation_bound": 0.1, "verdict": v, "epsilon": 0.05}
+                 for i, v in enumerate(("safe", "unsafe", "uncertified"), 1)]
+    bars = _saved_figure(monkeypatch, lambda: plot_comparison(summaries, tmp_path / "c.png")
+                         ).axes[1].patches
+    compare = {s["verdict"]: tuple(bar.get_facecolor()[:3])
+               for s, bar in zip(summaries, bars, strict=True)}
+    for verdict, rgb in compare.items():
+        assert rgb == pytest.approx(survey[verdict]), verdict
+        assert rgb == pytest.approx(to_rgb(VERDICT_COLOURS[verdict])), verdict
+    assert survey[NOT_RUN] == pytest.approx(to_rgb(VERDICT_COLOURS[NOT_RUN]))
+
+
+def test_number_formatter_renders_missing_and_infinite_as_before():
+    # The CSV fields (survey's old _num): "" not measured, "inf" not reached, else %g.
+    assert [fmt_number(x) for x in (None, math.nan, math.inf, 700.0, 0.029513)] == [
+        "", "", "inf", "700", "0.029513"]
+    # The terminal tables (reports' old _num): "n/a" for None and NaN, the caller's format.
+    assert [fmt_number(x, ".1f", missing="n/a") for x in (None, math.nan, math.inf, 3.14159)] == [
+        "n/a", "n/a", "inf", "3.1"]
+    # The markdown cells: "∞" for not reached.
+    assert [fmt_number(x, ",.0f", infinity="∞") for x in (math.inf, 12_345.0)] == ["∞", "12,345"]

@@ -9,11 +9,11 @@ import torch
 from envs import make_env
 from safedrl.agents import AGENTS
 from safedrl.agents.td3 import TD3, TD3Config, smoothed_target_action, td3_target
+from safedrl.app import prepare_run, train
 from safedrl.checkpoint import load_agent
 from safedrl.cli import main
 from safedrl.config import apply_overrides
 from safedrl.errors import UsageError
-from safedrl.training import prepare_run, train
 
 OBS = gym.spaces.Box(-10.0, 10.0, (3,), dtype=np.float32)
 ACT = gym.spaces.Box(np.array([0.0, -2.0], dtype=np.float32),
@@ -194,7 +194,7 @@ def test_checkpoint_round_trip(tmp_path):
                        overrides={"topology": "32,32", "learning_starts": "100",
                                   "batch_size": "32"},
                        out=tmp_path / "run", eval_every=300, eval_episodes=1, progress=False,
-                       tensorboard=False, env_maker=make_env)
+                       tensorboard=False)
     agent = train(spec).agent
     env = make_env("Pendulum-v1")
     loaded, payload = load_agent(tmp_path / "run" / "checkpoint.pt", env.observation_space,
@@ -224,7 +224,7 @@ def test_td3_learns_pendulum(tmp_path):
     steps = 10_000
     spec = prepare_run("td3", "Pendulum-v1", steps, seed=0, overrides={"topology": "64,64"},
                        out=tmp_path / "run", eval_every=2_500, eval_episodes=10,
-                       progress=False, tensorboard=False, env_maker=make_env)
+                       progress=False, tensorboard=False)
     result = train(spec)
     returns = [m["return_mean"] for m in result.metrics]
     assert returns[-1] > -400, f"TD3 did not learn Pendulum: eval returns {returns}"

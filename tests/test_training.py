@@ -4,10 +4,9 @@ import json
 import pytest
 import torch
 
-from envs import make_env
+from safedrl.app import prepare_run, train
 from safedrl.checkpoint import load_checkpoint
 from safedrl.metrics import WALL_COLUMNS, interactions_to_convergence, read_metrics
-from safedrl.training import prepare_run, train
 
 
 def _metrics_without_wall(path):
@@ -25,7 +24,7 @@ def test_same_seed_same_metrics(tmp_path, agent, overrides):
     for name in ("a", "b"):
         spec = prepare_run(agent, "cartpole", 1500, seed=3, overrides=overrides,
                            out=tmp_path / name, eval_every=500, eval_episodes=3,
-                           progress=False, tensorboard=False, env_maker=make_env)
+                           progress=False, tensorboard=False)
         train(spec)
         runs.append(_metrics_without_wall(tmp_path / name / "metrics.csv"))
     assert len(runs[0]) == 3 and runs[0] == runs[1]
@@ -35,7 +34,7 @@ def test_same_seed_same_metrics(tmp_path, agent, overrides):
 
 def test_run_folder_contents(tmp_path):
     spec = prepare_run("dqn", "cartpole", 1000, seed=0, out=tmp_path / "run", eval_every=500,
-                       eval_episodes=2, progress=False, tensorboard=True, env_maker=make_env)
+                       eval_episodes=2, progress=False, tensorboard=True)
     result = train(spec)
     run = tmp_path / "run"
     names = {p.name for p in run.iterdir()}
@@ -57,7 +56,7 @@ def _ppo_run_stopped_at_step_1000(tmp_path, monkeypatch, stop):
     """A short PPO run whose 1000th observe() calls ``stop()`` first."""
     spec = prepare_run("ppo", "cartpole", 5000, seed=0, overrides={"n_steps": "128"},
                        out=tmp_path / "run", eval_every=400, eval_episodes=2, progress=False,
-                       tensorboard=False, env_maker=make_env)
+                       tensorboard=False)
     from safedrl.agents.ppo import PPO
 
     real_observe = PPO.observe
@@ -96,7 +95,7 @@ def test_interactions_to_convergence_needs_the_next_evaluation_to_hold():
 
 def test_training_uses_one_torch_thread(tmp_path):
     spec = prepare_run("dqn", "cartpole", 10, out=tmp_path / "r", progress=False,
-                       tensorboard=False, eval_episodes=1, env_maker=make_env)
+                       tensorboard=False, eval_episodes=1)
     train(spec)
     assert torch.get_num_threads() == 1
 
@@ -118,22 +117,21 @@ def test_sigterm_stops_like_ctrl_c(tmp_path, monkeypatch):
 
 def test_a_budget_below_one_rollout_warns(tmp_path, capsys):
     prepare_run("ppo", "cartpole", 1000, seed=0, out=tmp_path / "run", progress=False,
-                tensorboard=False, env_maker=make_env)
+                tensorboard=False)
     assert "leaves ppo with no update (n_steps is 2,048)" in capsys.readouterr().err
     # A replay agent that would never leave its random warm-up says so too.
     prepare_run("dqn", "cartpole", 1000, seed=0, out=tmp_path / "dqn", progress=False,
-                tensorboard=False, env_maker=make_env)
+                tensorboard=False)
     assert "leaves dqn with no update (learning_starts is 1,000)" in capsys.readouterr().err
     prepare_run("dqn", "cartpole", 1001, seed=0, out=tmp_path / "dqn2", progress=False,
-                tensorboard=False, env_maker=make_env)
+                tensorboard=False)
     assert capsys.readouterr().err == ""
 
 
 def test_a_nan_loss_ends_the_run_as_diverged(tmp_path):
     # Adam moves each weight by about lr per step: at 1e30 the Q-values overflow to NaN.
     spec = prepare_run("dqn", "cartpole", 3000, seed=0, overrides={"lr": "1e30"},
-                       out=tmp_path / "run", progress=False, tensorboard=False,
-                       env_maker=make_env)
+                       out=tmp_path / "run", progress=False, tensorboard=False)
     result = train(spec)
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert result.status == summary["status"] == "diverged"
@@ -144,7 +142,7 @@ def test_a_nan_loss_ends_the_run_as_diverged(tmp_path):
 def test_a_rate_not_measured_yet_is_not_divergence(tmp_path):
     # TRACE reports its violation rate as NaN until an episode has ended: no divergence.
     spec = prepare_run("trace", "cartpole", 1100, seed=0, out=tmp_path / "run", progress=False,
-                       tensorboard=False, env_maker=make_env)
+                       tensorboard=False)
     result = train(spec)
     assert result.status == "finished" and result.steps_done == 1100
     rows = (tmp_path / "run" / "diagnostics.csv").read_text().splitlines()

@@ -17,11 +17,11 @@ from safedrl.agents.trpo import (
     fisher_vector_product,
     line_search,
 )
+from safedrl.app import prepare_run, train
 from safedrl.checkpoint import load_agent, save_checkpoint
 from safedrl.config import apply_overrides, config_to_dict
 from safedrl.errors import UsageError
 from safedrl.metrics import interactions_to_convergence
-from safedrl.training import make_gymnasium_env, prepare_run, train
 
 
 def _spd(n: int, seed: int) -> torch.Tensor:
@@ -221,7 +221,7 @@ def test_trpo_reaches_195_on_cartpole(tmp_path, seed):
     # from 8,192, 4,096 and 6,144 steps on all three kernel paths measured
     # (benchmarks/learning_spread.py); six rollouts leave one more to spare.
     spec = prepare_run("trpo", "cartpole", 12_288, seed, out=tmp_path / "run", eval_every=2_048,
-                       eval_episodes=10, progress=False, tensorboard=False, env_maker=make_env)
+                       eval_episodes=10, progress=False, tensorboard=False)
     result = train(spec)
     returns = [m["return_mean"] for m in result.metrics]
     steps_to = interactions_to_convergence([m["step"] for m in result.metrics], returns, 195.0)
@@ -279,7 +279,7 @@ def test_trpo_with_box_actions_keeps_actions_in_bounds_and_moves_its_std(tmp_pat
     spec = prepare_run("trpo", "Pendulum-v1", 512, seed=0,
                        overrides={"n_steps": "128", "batch_size": "64", "n_critic_updates": "2"},
                        out=tmp_path / "run", eval_every=256, eval_episodes=1, progress=False,
-                       tensorboard=False, env_maker=make_gymnasium_env)
+                       tensorboard=False)
     result = train(spec)
     agent = result.agent
     assert isinstance(agent, TRPO) and not agent.net.discrete and agent.updates == 4

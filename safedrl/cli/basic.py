@@ -6,15 +6,7 @@ import argparse
 import math
 import sys
 
-from safedrl.cli.common import (
-    check_episodes,
-    check_epsilon,
-    check_seed,
-    count,
-    deployed_env,
-    load_decider,
-    overrides,
-)
+from safedrl.cli.common import count, overrides
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -44,6 +36,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--episodes", type=count, default=100)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--epsilon", type=float, default=0.05, help="safety level ε")
+    e.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="an option of the controller, e.g. horizon=30 solver=ipopt for mpc "
+                   "(repeatable)")
     e.add_argument("--json", action="store_true", help="one JSON object on stdout")
     e.set_defaults(func=cmd_eval)
 
@@ -83,15 +78,12 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from controllers import make_controller
-    from envs import make_env
-    from safedrl.training import prepare_run, train
+    from safedrl.app import prepare_run, train
 
     spec = prepare_run(args.agent, args.env, args.steps, args.seed, overrides(args.sets),
                        args.preset, args.out, eval_every=args.eval_every,
                        eval_episodes=args.eval_episodes, progress=not args.quiet,
-                       tensorboard=not args.no_tensorboard, env_maker=make_env,
-                       backup_maker=make_controller)
+                       tensorboard=not args.no_tensorboard)
     result = train(spec)
     final = result.summary["final_eval"] or {}
     conv = result.summary["interactions_to_convergence"]
@@ -107,21 +99,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from envs import make_env
-    from safedrl.evaluation import evaluate
-    from safedrl.reports import print_table, to_json
-    from safedrl.seeding import seed_everything, single_thread_torch
+    from safedrl.app.evaluate import evaluate_decider
+    from safedrl.comparison.tables import print_table
+    from safedrl.json_io import to_json
+    from safedrl.training import check_epsilon
 
-    check_episodes(args.episodes)
-    check_seed(args.seed)
     check_epsilon(args.epsilon)
-    single_thread_torch()
-    seed_everything(args.seed)
-    env = make_env(args.env)
-    decider, extra = load_decider(args.decider, args.env, env)
-    env = deployed_env(env, decider, args.env)
-    result = evaluate(decider, env, args.episodes, args.seed, args.decider, args.env)
-    result.extra.update(extra)
+    result = evaluate_decider(args.decider, args.env, args.episodes, args.seed,
+                              overrides(args.sets))
     summary = result.summary(args.epsilon)
     if args.json:
         print(to_json(summary))
@@ -129,5 +114,3 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print_table([summary], title=f"{args.decider} on {args.env}, {args.episodes} episodes "
                     f"from seed {args.seed}")
     return 0
-
-

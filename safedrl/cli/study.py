@@ -58,26 +58,14 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_study(args: argparse.Namespace) -> int:
-    from studies import STUDIES
-    from studies.definition import load_study
-    from studies.runner import (
-        DEFAULT_STORAGE,
-        best_safe_trial,
-        open_storage,
-        run_study,
-        still_running,
-        study_name,
-        trial_rows,
-        unfinished,
-    )
-    from studies.storage import mask_url
+    from safedrl.style import terminal
+    from studies.definition import find_study, load_study, study_name
+    from studies.presentation import best_safe_line, trials_table, write_trials_table
+    from studies.runner import run_study
+    from studies.storage import DEFAULT_STORAGE, mask_url, open_storage
+    from studies.workers import still_running, unfinished
 
-    path = STUDIES.get(args.name) or Path(args.name)
-    if args.name not in STUDIES and args.name.endswith(".toml") and not path.is_file():
-        raise UsageError(f"study file {args.name!r} not found")
-    if args.name not in STUDIES and not path.is_file():
-        raise UsageError(f"unknown study {args.name!r}; allowed: {', '.join(STUDIES)}, or a "
-                         "path to a study TOML file")
+    path = find_study(args.name)
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
     # Every check of the study, the env included, before the storage is opened (and made).
@@ -92,31 +80,14 @@ def cmd_study(args: argparse.Namespace) -> int:
     study = run_study(defn, url, runs_root=args.runs, progress=not args.quiet,
                       workers=args.workers, heartbeat_s=args.heartbeat)
     wall = time.perf_counter() - start
-    rows = trial_rows(study)
-    from rich.table import Table
-
-    from safedrl.reports import terminal
-
-    table = Table(title=f"{study_name(defn)} ({wall:.0f} s this run)")
-    for col in (rows[0] if rows else {"trial": 0}):
-        table.add_column(col, justify="right")
-    for r in rows:
-        table.add_row(*["—" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
-                        for v in r.values()])
-    terminal().print(table)
-    best = best_safe_trial(study)
-    if best is None:
-        print(f"no trial is safe at ε = {defn.epsilon} (violation bound ≤ ε); see the bound "
-              "column")
-    else:
-        print(f"best safe trial: #{best.number} {best.params} return {best.value:.1f}, "
-              f"P(violation) ≤ {best.user_attrs['violation_bound']:.3f}")
+    terminal().print(trials_table(study, f"{study_name(defn)} ({wall:.0f} s this run)"))
+    print(best_safe_line(study, defn.epsilon))
     if args.report is not None:
-        from studies.report import study_report
+        from studies.figures import write_figures
 
         out = Path(args.report) if args.report else (
             Path(args.runs) / study_name(defn).replace(":", "_") / "report")
-        files = study_report(study, out)
+        files = write_trials_table(study, out) + write_figures(study, out)
         print("report: " + ", ".join(str(f) for f in files))
     left = unfinished(study, defn)
     running = still_running(study)  # by a process this one cannot wait for

@@ -1,15 +1,16 @@
-"""A study's figures, redrawn from its own runs: the robotics report's curves per swept value
-(mean evaluation return, evaluation cost, actor and critic loss against env steps), and
-Optuna's parameter importances and parallel coordinates over the finished trials.
+"""A study's figures (``safedrl study --report``), redrawn from its own runs: the robotics
+report's curves per swept value (mean evaluation return, evaluation cost, actor and critic loss
+against env steps), and Optuna's parameter importances and parallel coordinates over the
+finished trials.
 
 Each trial's curve is the mean over its seeds at each evaluation step, read from the run
-folders the trial recorded (``metrics.csv`` and ``diagnostics.csv``).
+folders the trial recorded (``metrics.csv`` and ``diagnostics.csv``). The trials table
+beside them is :func:`studies.presentation.write_trials_table`.
 """
 
 from __future__ import annotations
 
 import csv
-import math
 import warnings
 from collections import defaultdict
 from pathlib import Path
@@ -20,9 +21,9 @@ import optuna
 from optuna.trial import TrialState
 
 from safedrl.metrics import read_metrics
-from safedrl.reports import markdown_table
 from safedrl.stats import seed_band
-from studies.runner import DONE, trial_rows
+from studies.objective import skipped
+from studies.presentation import DONE
 
 # Loss keys the agents log, in the order they are drawn: (actor-side, critic-side).
 LOSS_KEYS = (("actor_loss", "policy_loss"), ("critic_loss", "value_loss", "loss"))  # DQN: loss
@@ -74,8 +75,7 @@ def plot_curves(study: optuna.Study, path: Path, title: str) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    trials = [t for t in study.get_trials(deepcopy=False, states=DONE)
-              if "skipped" not in t.user_attrs]
+    trials = [t for t in study.get_trials(deepcopy=False, states=DONE) if not skipped(t)]
     swept = sorted({k for t in trials for k in t.params})
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharex=True)
     panels = {"return": axes[0, 0], "cost": axes[0, 1], "actor loss": axes[1, 0],
@@ -143,34 +143,10 @@ def plot_optuna(study: optuna.Study, out: Path) -> list[Path]:
     return written
 
 
-def write_trials_table(study: optuna.Study, out: Path) -> list[dict[str, Any]]:
-    rows = trial_rows(study)
-    columns: list[str] = []
-    for r in rows:
-        columns += [k for k in r if k not in columns]
-    with open(out / "trials.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=columns)
-        w.writeheader()
-        w.writerows(rows)
-    cells = [[_cell(r.get(c)) for c in columns] for r in rows]
-    (out / "trials.md").write_text(f"# {study.study_name}\n\n" + markdown_table(columns, cells))
-    return rows
-
-
-def _cell(value: Any) -> str:
-    if value is None:
-        return "—"
-    if isinstance(value, float):
-        return "n/a" if math.isnan(value) else f"{value:.4g}"
-    return str(value)
-
-
-def study_report(study: optuna.Study, out: Path) -> list[Path]:
-    """Write the trials table and every figure into ``out``; returns the files written."""
+def write_figures(study: optuna.Study, out: Path) -> list[Path]:
+    """Every figure the trials allow, into ``out``; returns the files written."""
     out.mkdir(parents=True, exist_ok=True)
-    write_trials_table(study, out)
-    files = [out / "trials.csv", out / "trials.md"]
+    files = []
     if plot_curves(study, out / "curves.png", study.study_name):
         files.append(out / "curves.png")
-    files += plot_optuna(study, out)
-    return files
+    return files + plot_optuna(study, out)

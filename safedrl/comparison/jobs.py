@@ -1,0 +1,151 @@
+"""The comparison's work: train one agent with one seed and certify it on the shared episodes
+(the same function serves ``safedrl compare`` and the studies' trials), evaluate a decider
+that is not trained here, and run the training jobs in worker processes.
+
+Like :mod:`safedrl.training`, it does not import ``envs`` or ``controllers``: a
+:class:`TrainJob` carries its :class:`~safedrl.training.RunSpec`, whose env and backup makers
+the caller chose (:mod:`safedrl.app` binds them), and controllers arrive already built.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import gymnasium as gym
+
+from safedrl.decider import Decider
+from safedrl.evaluation import EvalResult, evaluate
+from safedrl.json_io import write_json
+from safedrl.seeding import seed_everything, single_thread_torch
+from safedrl.shield import shield_name
+from safedrl.training import RunSpec, train
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """Train one agent with one seed, then certify it on the comparison's episodes."""
+
+    token: str  # the decider's name in the comparison
+    spec: RunSpec
+    episodes: int
+    seed: int  # episode i of the certification is reset with seed + i
+    epsilon: float
+
+
+@dataclass
+class SeedOutcome:
+    """One decider (one training seed of it, for an agent) evaluated on the shared episodes."""
+
+    token: str
+    train_seed: int | None  # None: not trained here (a controller or a checkpoint)
+    result: EvalResult | None  # None when training did not finish (interrupted, diverged)
+    curve: list[dict[str, float]] | None = None  # training evaluations (metrics.csv rows)
+    info: dict[str, Any] = field(default_factory=dict)  # status, wall_s, run_dir, steps …
+
+    @property
+    def interrupted(self) -> bool:
+        return self.info.get("status") == "interrupted"
+
+
+def train_and_certify(job: TrainJob,
+                      on_eval: Callable[[dict[str, float]], str | None] | None = None
+                      ) -> SeedOutcome:
+    """Train ``job.spec`` and evaluate the agent on the shared episodes; the evaluation is also
+    written to ``certify.json`` in the run folder (``EvalResult.summary`` plus extras).
+    ``on_eval`` is :func:`~safedrl.training.train`'s hook (a study's pruner stops a run there)."""
+    start = time.perf_counter()
+    run = train(job.spec, on_eval=on_eval)
+    info: dict[str, Any] = {"status": run.status, "run_dir": str(job.spec.run_dir),
+                            "train_steps": run.steps_done,
+                            "train_wall_s": run.summary.get("wall_s"),
+                            "stop_reason": run.summary.get("stop_reason"),
+                            "interactions_to_convergence":
+                                run.summary.get("interactions_to_convergence")}
+    if run.status != "finished":  # a diverged agent has nothing left to certify
+        info["wall_s"] = time.perf_counter() - start
+        return SeedOutcome(job.token, job.spec.seed, None, run.metrics, info)
+    seed_everything(job.seed)
+    env = job.spec.make_env()  # behind the shield the config asks for, as it was trained
+    try:
+        result = evaluate(run.agent, env, job.episodes, job.seed, job.token, job.spec.env)
+    finally:
+        env.close()
+    result.extra.update({"kind": "agent", "agent": job.spec.agent, "train_seed": job.spec.seed,
+                         "train_steps": run.steps_done, "run_dir": str(job.spec.run_dir),
+                         "shield": shield_name(job.spec.config)})
+    write_json(job.spec.run_dir / "certify.json", result.summary(job.epsilon))
+    info["wall_s"] = time.perf_counter() - start
+    return SeedOutcome(job.token, job.spec.seed, result, run.metrics, info)
+
+
+def evaluate_fixed(token: str, decider: Decider, env: gym.Env, episodes: int, seed: int,
+                   env_name: str, extra: dict[str, Any]) -> SeedOutcome:
+    """Evaluate a decider that is not trained here (a controller or a checkpoint)."""
+    start = time.perf_counter()
+    seed_everything(seed)
+    result = evaluate(decider, env, episodes, seed, token, env_name)
+    result.extra.update(extra)
+    result.extra.setdefault("shield", shield_name(getattr(decider, "config", None)))
+    return SeedOutcome(token, None, result, None,
+                       {"status": "finished", "wall_s": time.perf_counter() - start})
+
+
+def _worker_init() -> None:
+    single_thread_torch()
+
+
+def run_training(jobs: Sequence[TrainJob], workers: int = 1,
+                 on_done: Callable[[SeedOutcome, int, int], None] | None = None
+                 ) -> list[SeedOutcome]:
+    """Run ``jobs`` (in their order in the result) in this process, or in up to ``workers``
+    processes; ``on_done(outcome, done, total)`` after each one.
+
+    The processes are spawned, not forked: a forked child inherits torch's thread pools and
+    locks in whatever state they were in. Each job seeds everything itself, so the numbers do
+    not depend on which process ran it, nor on the order the jobs finish in. Without a shield
+    or an MPC inside, nothing of an agent's behaviour depends on timing; its decision times,
+    measured while the other jobs run, do.
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    total = len(jobs)
+    if workers == 1 or total <= 1:
+        single_thread_torch()
+        outcomes = []
+        for job in jobs:
+            outcome = train_and_certify(job)
+            outcomes.append(outcome)
+            if on_done is not None:
+                on_done(outcome, len(outcomes), total)
+            if outcome.interrupted:  # Ctrl-C reached train(): stop here, as a single run does
+                raise KeyboardInterrupt
+        return outcomes
+    # Bars from several processes would interleave: the caller reports each job as it ends.
+    jobs = [replace(j, spec=replace(j.spec, progress=False)) for j in jobs]
+    context = multiprocessing.get_context("spawn")
+    results: dict[int, SeedOutcome] = {}
+    with ProcessPoolExecutor(max_workers=min(workers, total), mp_context=context,
+                             initializer=_worker_init) as pool_:
+        futures: dict[Future, int] = {pool_.submit(train_and_certify, j): i
+                                      for i, j in enumerate(jobs)}
+        pending = set(futures)
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in sorted(done, key=futures.__getitem__):
+                    results[futures[fut]] = outcome = fut.result()
+                    if on_done is not None:
+                        on_done(outcome, len(results), total)
+        except KeyboardInterrupt:
+            # The workers got the same Ctrl-C and are completing their run folders: let them.
+            pool_.shutdown(wait=True, cancel_futures=True)
+            raise
+    outcomes = [results[i] for i in range(total)]
+    if any(o.interrupted for o in outcomes):
+        raise KeyboardInterrupt
+    return outcomes

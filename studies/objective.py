@@ -1,0 +1,172 @@
+"""One trial of a study: its parameters, its runs (one per seed, trained and certified as
+``safedrl compare`` does it), and what it records for Optuna.
+
+The trial's value is the mean certified return over its seeds, each certified on
+``certify_episodes`` fresh episodes (written to the run's ``certify.json``, which
+``safedrl report`` reads); its safety constraint, stored for Optuna's constraints mechanism, is
+(violation bound − ε), so the best trial reported is the best *safe* one. Every periodic
+evaluation is reported to Optuna as an intermediate value (at the trial's cumulative env step
+over its seeds), so the study's pruner can stop a bad trial early. A diverging trial (a
+non-finite loss or return) is ended as *pruned* with the reason in its ``failure`` attribute:
+the same parameters would diverge again, so a resume does not rerun it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import optuna
+
+from safedrl.app import prepare_run
+from safedrl.comparison import TrainJob, train_and_certify
+from safedrl.training import EvalHook
+from studies.definition import StudyDef
+
+CONSTRAINT_ATTR = "constraint"
+# The certification's episodes, apart from training's and the periodic evaluations' seeds.
+CERTIFY_SEED = 2_000_000
+
+
+def constraints(trial: optuna.trial.FrozenTrial) -> list[float]:
+    """(violation bound − ε) per constraint; a trial with none recorded counts as unsafe."""
+    return trial.user_attrs.get(CONSTRAINT_ATTR, [1.0])
+
+
+def is_safe_trial(trial: optuna.trial.FrozenTrial) -> bool:
+    """Every constraint (violation bound − ε) satisfied."""
+    return all(c <= 0 for c in constraints(trial))
+
+
+def skipped(trial: optuna.trial.FrozenTrial) -> bool:
+    """A trial ended at once because no queued one was left for its worker (see below)."""
+    return "skipped" in trial.user_attrs
+
+
+def study_sampler(defn: StudyDef, seed: int = 0) -> optuna.samplers.BaseSampler:
+    """The study's sampler. ``seed`` must differ between the processes of one study (and
+    between a run and its resume), or they would all draw the same parameters."""
+    if defn.sampler == "tpe":
+        return optuna.samplers.TPESampler(seed=seed, constraints_func=constraints)
+    # Grid points arrive as queued trials with fixed parameters, so any sampler serves them.
+    return optuna.samplers.RandomSampler(seed=seed)
+
+
+def study_pruner(defn: StudyDef) -> optuna.pruners.BasePruner:
+    if defn.pruner == "median":
+        # Compare only after a quarter of the first seed's budget, against two finished trials.
+        return optuna.pruners.MedianPruner(n_startup_trials=2,
+                                           n_warmup_steps=max(1, defn.steps // 4))
+    if defn.pruner == "hyperband":
+        return optuna.pruners.HyperbandPruner(min_resource=max(1, defn.steps // 4),
+                                              max_resource=defn.steps * defn.seeds)
+    return optuna.pruners.NopPruner()
+
+
+def _suggest(trial: optuna.Trial, defn: StudyDef) -> dict[str, Any]:
+    params = {}
+    for p in defn.space:
+        if p.values is not None:
+            params[p.name] = trial.suggest_categorical(p.name, list(p.values))
+        elif p.integer:
+            params[p.name] = trial.suggest_int(p.name, int(p.low), int(p.high), log=p.log)
+        else:
+            params[p.name] = trial.suggest_float(p.name, float(p.low), float(p.high), log=p.log)
+    return params
+
+
+def _pruning_hook(trial: optuna.Trial, defn: StudyDef, offset: int,
+                  check_stop: Callable[[], None]) -> EvalHook:
+    """Report each periodic evaluation to Optuna; the reason to stop training, if any."""
+    def report(row: dict[str, float]) -> str | None:
+        check_stop()
+        step = offset + int(row["step"])
+        try:
+            if math.isfinite(row["return_mean"]):
+                trial.report(row["return_mean"], step)
+        except optuna.exceptions.UpdateFinishedTrialError:
+            # Another worker took this one for dead (a pause longer than the grace period)
+            # and queued it again: stop; the retry runs it.
+            return "taken for dead by another worker; its retry runs it"
+        if trial.should_prune():
+            return (f"pruned at step {step:,} of {defn.steps * defn.seeds:,}: "
+                    f"return {row['return_mean']:.1f}")
+        return None
+
+    return report
+
+
+def make_objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, artifacts: Path,
+                   check_stop: Callable[[], None] = lambda: None
+                   ) -> Callable[[optuna.Trial], float]:
+    """The objective of study ``name``; ``check_stop`` is called at each evaluation (a worker
+    raises a stop there that could not be raised where it came)."""
+    def objective(trial: optuna.Trial) -> float:
+        if not trial.user_attrs.get("queued"):
+            # Another worker took the last queued trial between our look and our ask.
+            trial.set_user_attr("skipped", "no queued trial was left for this worker")
+            raise optuna.TrialPruned("skipped")
+        overrides = {**defn.fixed, **_suggest(trial, defn)}
+        returns, costs, bounds, violations, conv, dirs = [], [], [], [], [], []
+        start = time.perf_counter()
+        for index in range(defn.seeds):
+            # The study's tag keeps the folders of one study apart from those of a study of
+            # the same name in another storage (both number their trials from 0).
+            out = (runs_root / name.replace(":", "_") / trial.study.user_attrs["run_tag"]
+                   / f"trial{trial.number:04d}" / f"seed{index}").resolve()
+            spec = prepare_run(defn.agent, defn.env, defn.steps, index, overrides=overrides,
+                               out=out, eval_every=defn.eval_every,
+                               eval_episodes=defn.eval_episodes, progress=progress)
+            # Certified on enough episodes for the bound to mean something (0 violations in
+            # 59 episodes are needed to show P(violation) <= 0.05), as compare certifies.
+            job = TrainJob(defn.agent, spec, defn.certify_episodes, CERTIFY_SEED, defn.epsilon)
+            outcome = train_and_certify(
+                job, on_eval=_pruning_hook(trial, defn, index * defn.steps, check_stop))
+            dirs.append(str(out))
+            trial.set_user_attr("run_dirs", dirs)
+            _upload_curves(trial, out, artifacts)
+            status, reason = outcome.info["status"], outcome.info["stop_reason"]
+            if status == "interrupted":
+                raise KeyboardInterrupt
+            if outcome.result is None:  # pruned or diverged: nothing was certified
+                if status == "diverged":
+                    trial.set_user_attr("failure", f"diverged: {reason} (seed {index})")
+                trial.set_user_attr("stop_reason", reason)
+                trial.set_user_attr("wall_s", round(time.perf_counter() - start, 2))
+                raise optuna.TrialPruned(reason)
+            final = outcome.result.summary(defn.epsilon)
+            returns.append(final["return_mean"])
+            costs.append(final["cost_mean"])
+            bounds.append(final["violation_bound"])
+            violations.append(int(final["violations"]))
+            conv.append(outcome.info["interactions_to_convergence"])
+        value = float(np.mean(returns))
+        bound = float(np.max(bounds))
+        trial.set_user_attr("cost_mean", float(np.mean(costs)))
+        trial.set_user_attr("violation_bound", bound)
+        trial.set_user_attr("violations", violations)
+        trial.set_user_attr("interactions_to_convergence", conv)
+        trial.set_user_attr("wall_s", round(time.perf_counter() - start, 2))
+        trial.set_user_attr(CONSTRAINT_ATTR, [bound - defn.epsilon])
+        if not math.isfinite(value):
+            trial.set_user_attr("failure", "diverged: non-finite certified return")
+            raise optuna.TrialPruned("diverged: non-finite certified return")
+        return value
+
+    return objective
+
+
+def _upload_curves(trial: optuna.Trial, run_dir: Path, artifacts: Path) -> None:
+    """The run's learning curve and metrics, attached to the trial for the dashboard."""
+    from optuna.artifacts import FileSystemArtifactStore, upload_artifact
+
+    artifacts.mkdir(parents=True, exist_ok=True)
+    store = FileSystemArtifactStore(str(artifacts))
+    for name in ("learning_curve.png", "metrics.csv"):
+        path = run_dir / name
+        if path.is_file():
+            upload_artifact(artifact_store=store, file_path=str(path), study_or_trial=trial)

@@ -1,0 +1,159 @@
+"""What a study shows of its trials: the trial rows (for the terminal table, ``trials.csv`` and
+``trials.md``), the best safe trial, the line a worker logs per trial, and the study's note
+for the dashboard.
+
+A trial's verdict is the project's one rule, :func:`safedrl.stats.pooled_safety` over its seeds'
+certified violations k/n at the study's ε, as ``safedrl compare`` and ``safedrl report`` call
+it.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Any
+
+import optuna
+from optuna.trial import FrozenTrial, TrialState
+from rich.table import Table
+
+from safedrl.stats import pooled_safety
+from safedrl.style import markdown_table
+from studies.definition import StudyDef
+from studies.objective import is_safe_trial, skipped
+
+DONE = (TrialState.COMPLETE, TrialState.PRUNED)  # finished: a resume does not run it again
+
+
+def state_name(t: FrozenTrial) -> str:
+    """Its Optuna state, or "diverged" for a trial ended as pruned because it diverged."""
+    if "failure" in t.user_attrs and t.user_attrs["failure"].startswith("diverged"):
+        return "diverged"
+    return t.state.name.lower()
+
+
+def _verdict(t: FrozenTrial, budget: dict[str, Any]) -> str | None:
+    """Safe / Unsafe / Uncertified from the seeds' certified k/n; None where the trial or the
+    study does not record them."""
+    violations = t.user_attrs.get("violations")
+    if not violations or "certify_episodes" not in budget or "epsilon" not in budget:
+        return None
+    n = int(budget["certify_episodes"])
+    safety = pooled_safety([(int(k), n) for k in violations], float(budget["epsilon"]))
+    return safety.verdict.capitalize()
+
+
+def trial_rows(study: optuna.Study) -> list[dict[str, Any]]:
+    """One row per finished trial (complete, pruned or diverged), for tables and reports."""
+    budget = study.user_attrs.get("budget", {})  # the settings every trial ran with
+    rows = []
+    for t in study.get_trials(deepcopy=False):
+        if t.state not in DONE or skipped(t):
+            continue
+        state = state_name(t)
+        rows.append({"trial": t.number, **t.params, "state": state,
+                     # the mean certified return; a pruned trial's value is its last
+                     # evaluation; a diverged one has none
+                     "return": None if state == "diverged" else t.value,
+                     "cost": t.user_attrs.get("cost_mean"),
+                     "bound": t.user_attrs.get("violation_bound"),
+                     "verdict": _verdict(t, budget) if t.state == TrialState.COMPLETE else None,
+                     "steps_to_threshold": ", ".join(
+                         "not reached" if c is None else f"{c:,}"
+                         for c in t.user_attrs.get("interactions_to_convergence", [])),
+                     "wall_s": t.user_attrs.get("wall_s"),
+                     "note": t.user_attrs.get("failure") or t.user_attrs.get("stop_reason", "")})
+    return rows
+
+
+def best_safe_trial(study: optuna.Study) -> FrozenTrial | None:
+    safe = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+            if is_safe_trial(t)]
+    return max(safe, key=lambda t: t.value) if safe else None
+
+
+def _best(t: FrozenTrial) -> str:
+    return (f"#{t.number} {t.params}, return {t.value:.1f}, P(violation) ≤ "
+            f"{t.user_attrs['violation_bound']:.3f}")
+
+
+def best_safe_line(study: optuna.Study, epsilon: float) -> str:
+    """The line printed after the table."""
+    best = best_safe_trial(study)
+    if best is None:
+        return (f"no trial is safe at ε = {epsilon} (violation bound ≤ ε); see the bound "
+                "column")
+    return f"best safe trial: {_best(best)}"
+
+
+def trial_line(t: FrozenTrial, label: str = "") -> str:
+    """A worker's line on a trial it ran."""
+    outcome = f"return {t.value:.1f}" if t.value is not None else t.user_attrs.get(
+        "failure", t.user_attrs.get("stop_reason", ""))
+    return (f"{label}trial {t.number} {t.params}: {state_name(t)}, {outcome} "
+            f"({t.user_attrs.get('wall_s', 0):.0f} s)")
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, float):
+        return "n/a" if math.isnan(value) else f"{value:.4g}"
+    return str(value)
+
+
+def trials_table(study: optuna.Study, title: str) -> Table:
+    """The table ``safedrl study`` prints: one row per finished trial."""
+    rows = trial_rows(study)
+    table = Table(title=title)
+    for col in (rows[0] if rows else {"trial": 0}):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(*[_cell(v) for v in r.values()])
+    return table
+
+
+def write_trials_table(study: optuna.Study, out: Path) -> list[Path]:
+    """``trials.csv`` and ``trials.md`` in ``out``; returns them."""
+    rows = trial_rows(study)
+    columns: list[str] = []
+    for r in rows:
+        columns += [k for k in r if k not in columns]
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "trials.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=columns)
+        w.writeheader()
+        w.writerows(rows)
+    cells = [[_cell(r.get(c)) for c in columns] for r in rows]
+    (out / "trials.md").write_text(f"# {study.study_name}\n\n" + markdown_table(columns, cells))
+    return [out / "trials.csv", out / "trials.md"]
+
+
+def study_note(study: optuna.Study, defn: StudyDef) -> str:
+    """The study's definition and best safe trial, in markdown."""
+    best = best_safe_trial(study)
+    lines = [f"# {study.study_name}", "", defn.description or "", "",
+             f"- definition: `{defn.path}`",
+             f"- agent `{defn.agent}` on `{defn.env}`, {defn.steps:,} steps × {defn.seeds} "
+             f"seed(s) per trial, sampler {defn.sampler}, pruner {defn.pruner}",
+             f"- fixed: {defn.fixed or 'nothing'}",
+             "- space: " + "; ".join(
+                 f"{p.name} ∈ {list(p.values)}" if p.values is not None else
+                 f"{p.name} ∈ [{p.low}, {p.high}]{' (log)' if p.log else ''}"
+                 for p in defn.space),
+             f"- safety: ε = {defn.epsilon}, certified on {defn.certify_episodes} episodes "
+             "per seed", ""]
+    if best is None:
+        lines.append(f"**No safe trial** (violation bound ≤ {defn.epsilon}) among "
+                     f"{len(trial_rows(study))} finished.")
+    else:
+        lines.append(f"**Best safe trial**: {_best(best)}.")
+    return "\n".join(lines) + "\n"
+
+
+def write_study_note(study: optuna.Study, defn: StudyDef) -> None:
+    """The note the dashboard shows beside the study."""
+    from optuna_dashboard import save_note
+
+    save_note(study, study_note(study, defn))
