@@ -19,7 +19,6 @@ few) over that period, 1/control_hz.
 from __future__ import annotations
 
 import casadi as ca
-import numpy as np
 
 from envs import crazyflie as cf
 
@@ -79,8 +78,3 @@ def discrete_dynamics(rpm_range: float, dt: float, steps: int = 1) -> ca.Functio
 def tilt_cosine(x: ca.SX | ca.MX) -> ca.SX | ca.MX:
     """cos(tilt) = R[2, 2] = cos(roll)·cos(pitch): the env's tilt, without an arccos."""
     return ca.cos(x[3]) * ca.cos(x[4])
-
-
-def hover_state() -> np.ndarray:
-    """At the target, level, at rest: the model's equilibrium with a = 0."""
-    return np.zeros(NX)

@@ -33,8 +33,8 @@ class EvalResult:
     extra: dict[str, Any] = field(default_factory=dict)  # the decider's diagnostics and labels
     # How the decider's diagnostics combine over seeds and which the comparison table shows
     # (safedrl.decider.Decider): the core never needs to know which decider made them.
-    summed: tuple[str, ...] = ()
-    columns: dict[str, str] = field(default_factory=dict)
+    summed_diagnostics: tuple[str, ...] = ()
+    diagnostic_columns: dict[str, str] = field(default_factory=dict)
 
     @property
     def returns(self) -> list[float]:

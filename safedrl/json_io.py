@@ -38,5 +38,8 @@ def write_json(path: str | Path, data: Any) -> None:
     """``data`` as indented JSON in ``path``, atomically: readers never see half a file."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(to_json(data, indent=2) + "\n")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(to_json(data, indent=2) + "\n")
+        os.replace(tmp, path)
+    finally:  # a full disk leaves no half-written temporary file behind
+        tmp.unlink(missing_ok=True)

@@ -85,17 +85,6 @@ class EpisodeStats:
             self.shield_interventions += 1
         self.length += 1
 
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            "return": self.ret,
-            "length": self.length,
-            "cost": self.cost,
-            "violated": self.violated,
-            "first_violation_step": self.first_violation_step,
-            "reasons": dict(self.reasons),
-            "shield_interventions": self.shield_interventions,
-        }
-
 
 class ViolationIndicator:
     """Per-step danger costs → increments of the episode's violation indicator.

@@ -62,3 +62,14 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(esc[0]) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(r) + " |" for r in esc[1:]]
     return "\n".join(lines) + "\n"
+
+
+def pyplot() -> Any:
+    """matplotlib's pyplot on the Agg backend: every figure here is written to a file, and a
+    machine without a display must draw them too. Imported when first drawn, not at import."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt

@@ -45,7 +45,7 @@ from safedrl.checkpoint import save_checkpoint
 from safedrl.config import apply_overrides, config_to_dict
 from safedrl.errors import DiskFull, UsageError, is_disk_full
 from safedrl.evaluation import evaluate
-from safedrl.json_io import to_json
+from safedrl.json_io import to_json, write_json
 from safedrl.metrics import METRICS_COLUMNS, interactions_to_convergence
 from safedrl.reproducible import kernel_record
 from safedrl.safety import DEFAULT_EPSILON, EpisodeStats
@@ -59,6 +59,7 @@ LOG_EVERY = 1_000  # env steps between TensorBoard points of the agent's diagnos
 MAX_SEED = 2**32 - 1
 MAX_STEPS = 10**12
 MAX_EPISODES = 10**6
+MAX_SEEDS = 1_000  # training seeds per agent or trial: more is a typo, and work that never ends
 
 EnvMaker = Callable[[str], gym.Env]
 # Called with each evaluation's metrics row; a returned string stops the run as "pruned" with
@@ -131,6 +132,11 @@ def check_episodes(episodes: int, flag: str = "--episodes") -> None:
         raise UsageError(f"{flag} must lie in [1, {MAX_EPISODES:,}], got {episodes:,}")
 
 
+def check_workers(workers: int, flag: str = "--workers") -> None:
+    if workers < 1:
+        raise UsageError(f"{flag} must be a number of processes >= 1, got {workers}")
+
+
 def check_epsilon(epsilon: float, flag: str = "--epsilon") -> None:
     if not 0.0 < epsilon < 1.0:
         raise UsageError(f"{flag} must lie in (0, 1), got {epsilon}")
@@ -191,8 +197,6 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     if steps > MAX_STEPS:
         raise UsageError(f"--steps must be at most {MAX_STEPS:,} env steps, got {steps:.3g}")
     check_seed(seed)
-    if eval_episodes <= 0:
-        raise UsageError(f"--eval-episodes must be positive, got {eval_episodes}")
     check_episodes(eval_episodes, "--eval-episodes")
     if eval_every is not None and eval_every <= 0:
         raise UsageError(f"--eval-every must be positive, got {eval_every}")
@@ -200,7 +204,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     shield = shield_name(config)
     if shield and backup_maker is None:
         raise UsageError(f"shield={shield!r} needs a backup controller, and this caller "
-                         "gives none (the CLI and the studies do)")
+                         "gives none (safedrl.app.prepare_run does)")
     probe = env_maker(env)
     try:
         problem = (AGENTS[agent].unsupported(probe.observation_space, probe.action_space)
@@ -559,15 +563,12 @@ def _summary(spec: RunSpec, status: str, steps_done: int, metrics: list[dict[str
 def _save_summary(spec: RunSpec, summary: dict[str, Any],
                   metrics: list[dict[str, float]]) -> None:
     """summary.json (atomically: readers never see half of it), then the learning curve."""
-    from safedrl.metrics import plot_learning_curves
+    from safedrl.comparison.figures import plot_seed_curves
+    from safedrl.stats import seed_band
 
-    tmp = spec.run_dir / ".summary.json.tmp"
-    try:
-        tmp.write_text(to_json(summary, indent=2) + "\n")
-        os.replace(tmp, spec.run_dir / "summary.json")
-    finally:
-        tmp.unlink(missing_ok=True)
-    if metrics:
-        plot_learning_curves({spec.agent: metrics}, spec.run_dir / "learning_curve.png",
-                             title=f"{spec.agent} on {spec.env} (seed {spec.seed})",
-                             threshold=spec.threshold)
+    write_json(spec.run_dir / "summary.json", summary)
+    if metrics:  # one seed: the band of a comparison's curves, with nothing to spread
+        band = {key: seed_band([metrics], key) for key in ("return_mean", "violation_bound")}
+        plot_seed_curves({spec.agent: band}, spec.run_dir / "learning_curve.png",
+                         title=f"{spec.agent} on {spec.env} (seed {spec.seed})",
+                         threshold=spec.threshold, subtitle="")

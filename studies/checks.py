@@ -3,7 +3,8 @@
 Every trial of a study that cannot run fails the same way, and each rerun queues it again:
 so the search space's points are built into the agent's config (its ``__post_init__`` range
 checks, and those between fields such as ``batch_size <= n_steps``), and the env is made once
-to see that the agent fits its spaces and that a shield the space asks for exists there.
+(by :mod:`safedrl.app.bind`, as the runs make it) to see that the agent fits its spaces and
+that each shield the space asks for can be made there.
 """
 
 from __future__ import annotations
@@ -83,8 +84,8 @@ def _points(space: tuple[Param, ...]) -> Iterator[dict[str, Any]]:
 
 
 def _check_env(defn: StudyDef, shields: set[str]) -> None:
-    from controllers import controller_class
-    from envs import make_env
+    from envs import resolve_env_id
+    from safedrl.app.bind import make_controller, make_env
 
     try:
         env = make_env(defn.env)
@@ -98,10 +99,10 @@ def _check_env(defn: StudyDef, shields: set[str]) -> None:
         problem = AGENTS[defn.agent].unsupported(env.observation_space, env.action_space)
         if problem:
             raise UsageError(f"study file {str(defn.path)!r}: {problem} (env {defn.env})")
-        env_id = env.spec.id if env.spec else defn.env
+        env_id = resolve_env_id(defn.env)
         for shield in sorted(shields):
-            try:
-                controller_class(shield, env_id)
+            try:  # the backup each of the trial's runs would make, with its default options
+                make_controller(shield, env_id, env.unwrapped)
             except UsageError as exc:
                 raise UsageError(f"study file {str(defn.path)!r}: shield {shield!r}: {exc}"
                                  ) from None

@@ -34,11 +34,10 @@ from typing import Any
 from safedrl.agents import AGENTS
 from safedrl.config import config_fields
 from safedrl.errors import UsageError
-from safedrl.training import MAX_EPISODES, MAX_STEPS, build_config
+from safedrl.training import MAX_SEEDS, MAX_STEPS, build_config, check_episodes, check_epsilon
 
 SAMPLERS = ("grid", "tpe", "random")
 PRUNERS = ("none", "median", "hyperband")
-MAX_SEEDS = 1_000  # training seeds per trial, as compare's --seeds
 
 STUDY_KEYS = {"agent", "env", "steps", "seeds", "sampler", "pruner", "trials", "epsilon",
               "eval_episodes", "eval_every", "certify_episodes", "description"}
@@ -166,21 +165,22 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
         if key in study and (not isinstance(study[key], int) or isinstance(study[key], bool)):
             raise _fail(path, f"[study] {key} must be an integer, got {study[key]!r}")
     if (study["steps"] <= 0 or study.get("seeds", 1) <= 0 or study.get("trials", 0) < 0
-            or study.get("eval_episodes", 10) <= 0 or study.get("certify_episodes", 100) <= 0
             or study.get("eval_every", 1) <= 0):
-        raise _fail(path, "steps, seeds and episode counts must be positive, trials >= 0")
+        raise _fail(path, "steps, seeds and eval_every must be positive, trials >= 0")
     # The same caps as the command line's, here so that a study past them creates no storage.
     if study["steps"] > MAX_STEPS:
         raise _fail(path, f"[study] steps must be at most {MAX_STEPS:,}, got {study['steps']:,}")
     if study.get("seeds", 1) > MAX_SEEDS:
         raise _fail(path, f"[study] seeds must be at most {MAX_SEEDS:,}, got {study['seeds']:,}")
-    for key in ("eval_episodes", "certify_episodes"):
-        if study.get(key, 1) > MAX_EPISODES:
-            raise _fail(path, f"[study] {key} must be at most {MAX_EPISODES:,}, got "
-                              f"{study[key]:,}")
     epsilon = study.get("epsilon", 0.05)
-    if not (_number(epsilon) and 0.0 < epsilon < 1.0):
+    if not _number(epsilon):
         raise _fail(path, f"[study] epsilon must be a number in (0, 1), got {epsilon!r}")
+    try:  # the command line's own checks, named by the study file's keys
+        for key, default in (("eval_episodes", 10), ("certify_episodes", 100)):
+            check_episodes(study.get(key, default), f"[study] {key}")
+        check_epsilon(epsilon, "[study] epsilon")
+    except UsageError as exc:
+        raise _fail(path, str(exc)) from None
     sampler = study.get("sampler", "grid")
     if sampler not in SAMPLERS:
         raise _fail(path, f"sampler {sampler!r} unknown; allowed: {', '.join(SAMPLERS)}")

@@ -5,7 +5,8 @@ finished trials.
 
 Each trial's curve is the mean over its seeds at each evaluation step, read from the run
 folders the trial recorded (``metrics.csv`` and ``diagnostics.csv``). The trials table
-beside them is :func:`studies.presentation.write_trials_table`.
+beside them is :func:`studies.presentation.write_trials_table`; :func:`write_report` writes
+both.
 """
 
 from __future__ import annotations
@@ -22,8 +23,10 @@ from optuna.trial import TrialState
 
 from safedrl.metrics import read_metrics
 from safedrl.stats import seed_band
-from studies.objective import skipped
-from studies.presentation import DONE
+from safedrl.style import fmt_number, pyplot
+from studies.definition import StudyDef
+from studies.objective import report_folder, skipped
+from studies.presentation import DONE, write_trials_table
 
 # Loss keys the agents log, in the order they are drawn: (actor-side, critic-side).
 LOSS_KEYS = (("actor_loss", "policy_loss"), ("critic_loss", "value_loss", "loss"))  # DQN: loss
@@ -65,16 +68,12 @@ def _label(trial: optuna.trial.FrozenTrial, swept: list[str]) -> str:
 
 
 def _short(value: Any) -> str:
-    return f"{value:.3g}" if isinstance(value, float) else str(value)
+    return fmt_number(value, ".3g", missing="nan") if isinstance(value, float) else str(value)
 
 
 def plot_curves(study: optuna.Study, path: Path, title: str) -> int:
     """Four panels over env steps, one line per finished trial; returns the lines drawn."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     trials = [t for t in study.get_trials(deepcopy=False, states=DONE) if not skipped(t)]
     swept = sorted({k for t in trials for k in t.params})
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharex=True)
@@ -114,10 +113,7 @@ def plot_curves(study: optuna.Study, path: Path, title: str) -> int:
 
 def plot_optuna(study: optuna.Study, out: Path) -> list[Path]:
     """Optuna's importance and parallel-coordinate plots, where the trials allow them."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from optuna.visualization import matplotlib as ovm
 
     complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
@@ -150,3 +146,11 @@ def write_figures(study: optuna.Study, out: Path) -> list[Path]:
     if plot_curves(study, out / "curves.png", study.study_name):
         files.append(out / "curves.png")
     return files + plot_optuna(study, out)
+
+
+def write_report(study: optuna.Study, defn: StudyDef, runs_root: str | Path = "runs/studies",
+                 out: str | Path | None = None) -> list[Path]:
+    """``study --report``: the trials table and every figure the trials allow, into ``out``
+    (default: :func:`studies.objective.report_folder`); returns the files written."""
+    folder = report_folder(defn, runs_root, out)
+    return write_trials_table(study, folder) + write_figures(study, folder)

@@ -24,12 +24,25 @@ import optuna
 
 from safedrl.app import prepare_run
 from safedrl.comparison import TrainJob, train_and_certify
+from safedrl.stats import pooled_safety
 from safedrl.training import EvalHook
-from studies.definition import StudyDef
+from studies.definition import StudyDef, study_name
 
 CONSTRAINT_ATTR = "constraint"
+VERDICT_ATTR = "verdict"  # safe / unsafe / uncertified, of stats.pooled_safety over the seeds
 # The certification's episodes, apart from training's and the periodic evaluations' seeds.
 CERTIFY_SEED = 2_000_000
+
+
+def study_folder(runs_root: str | Path, name: str) -> Path:
+    """Where the runs of study ``name`` (see :func:`studies.definition.study_name`) go under
+    ``runs_root``: ``<tag>/trialNNNN/seedK/`` below it, and ``report/`` by default."""
+    return Path(runs_root) / name.replace(":", "_")
+
+
+def report_folder(defn: StudyDef, runs_root: str | Path, out: str | Path | None = None) -> Path:
+    """``study --report``'s folder: ``out``, else ``report/`` in the study's run folder."""
+    return Path(out) if out else study_folder(runs_root, study_name(defn)) / "report"
 
 
 def constraints(trial: optuna.trial.FrozenTrial) -> list[float]:
@@ -111,12 +124,12 @@ def make_objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, a
             trial.set_user_attr("skipped", "no queued trial was left for this worker")
             raise optuna.TrialPruned("skipped")
         overrides = {**defn.fixed, **_suggest(trial, defn)}
-        returns, costs, bounds, violations, conv, dirs = [], [], [], [], [], []
+        returns, costs, certified, conv, dirs = [], [], [], [], []
         start = time.perf_counter()
         for index in range(defn.seeds):
             # The study's tag keeps the folders of one study apart from those of a study of
             # the same name in another storage (both number their trials from 0).
-            out = (runs_root / name.replace(":", "_") / trial.study.user_attrs["run_tag"]
+            out = (study_folder(runs_root, name) / trial.study.user_attrs["run_tag"]
                    / f"trial{trial.number:04d}" / f"seed{index}").resolve()
             spec = prepare_run(defn.agent, defn.env, defn.steps, index, overrides=overrides,
                                out=out, eval_every=defn.eval_every,
@@ -141,14 +154,15 @@ def make_objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, a
             final = outcome.result.summary(defn.epsilon)
             returns.append(final["return_mean"])
             costs.append(final["cost_mean"])
-            bounds.append(final["violation_bound"])
-            violations.append(int(final["violations"]))
+            certified.append((int(final["violations"]), int(final["episodes"])))
             conv.append(outcome.info["interactions_to_convergence"])
         value = float(np.mean(returns))
-        bound = float(np.max(bounds))
+        safety = pooled_safety(certified, defn.epsilon)  # the worst seed's bound
+        bound = float(safety.bound)
         trial.set_user_attr("cost_mean", float(np.mean(costs)))
         trial.set_user_attr("violation_bound", bound)
-        trial.set_user_attr("violations", violations)
+        trial.set_user_attr(VERDICT_ATTR, safety.verdict)
+        trial.set_user_attr("violations", [k for k, _ in certified])
         trial.set_user_attr("interactions_to_convergence", conv)
         trial.set_user_attr("wall_s", round(time.perf_counter() - start, 2))
         trial.set_user_attr(CONSTRAINT_ATTR, [bound - defn.epsilon])

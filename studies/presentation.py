@@ -1,16 +1,15 @@
 """What a study shows of its trials: the trial rows (for the terminal table, ``trials.csv`` and
-``trials.md``), the best safe trial, the line a worker logs per trial, and the study's note
-for the dashboard.
+``trials.md``), the best safe trial, the line printed before a study runs and the one a worker
+logs per trial, and the study's note for the dashboard.
 
 A trial's verdict is the project's one rule, :func:`safedrl.stats.pooled_safety` over its seeds'
 certified violations k/n at the study's ε, as ``safedrl compare`` and ``safedrl report`` call
-it.
+it: the objective stores it with the trial, and the tables show what it stored.
 """
 
 from __future__ import annotations
 
 import csv
-import math
 from pathlib import Path
 from typing import Any
 
@@ -19,9 +18,10 @@ from optuna.trial import FrozenTrial, TrialState
 from rich.table import Table
 
 from safedrl.stats import pooled_safety
-from safedrl.style import markdown_table
-from studies.definition import StudyDef
-from studies.objective import is_safe_trial, skipped
+from safedrl.style import fmt_number, markdown_table
+from studies.definition import StudyDef, study_name
+from studies.objective import VERDICT_ATTR, is_safe_trial, skipped
+from studies.storage import mask_url
 
 DONE = (TrialState.COMPLETE, TrialState.PRUNED)  # finished: a resume does not run it again
 
@@ -34,8 +34,11 @@ def state_name(t: FrozenTrial) -> str:
 
 
 def _verdict(t: FrozenTrial, budget: dict[str, Any]) -> str | None:
-    """Safe / Unsafe / Uncertified from the seeds' certified k/n; None where the trial or the
+    """Safe / Unsafe / Uncertified, as the objective stored it; for a trial stored before the
+    objective stored it, recomputed from the seeds' certified k/n; None where the trial or the
     study does not record them."""
+    if VERDICT_ATTR in t.user_attrs:
+        return str(t.user_attrs[VERDICT_ATTR]).capitalize()
     violations = t.user_attrs.get("violations")
     if not violations or "certify_episodes" not in budget or "epsilon" not in budget:
         return None
@@ -87,6 +90,12 @@ def best_safe_line(study: optuna.Study, epsilon: float) -> str:
     return f"best safe trial: {_best(best)}"
 
 
+def start_line(defn: StudyDef, url: str, workers: int) -> str:
+    """The line ``safedrl study`` prints before it runs anything."""
+    return (f"study {study_name(defn)}: {defn.n_trials} trials × {defn.seeds} seed(s) × "
+            f"{defn.steps:,} steps, {workers} worker(s), storage {mask_url(url)}")
+
+
 def trial_line(t: FrozenTrial, label: str = "") -> str:
     """A worker's line on a trial it ran."""
     outcome = f"return {t.value:.1f}" if t.value is not None else t.user_attrs.get(
@@ -99,7 +108,7 @@ def _cell(value: Any) -> str:
     if value is None:
         return "—"
     if isinstance(value, float):
-        return "n/a" if math.isnan(value) else f"{value:.4g}"
+        return fmt_number(value, ".4g", missing="n/a")
     return str(value)
 
 

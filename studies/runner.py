@@ -1,5 +1,6 @@
-"""Running a study: create or resume it in its storage, queue what it still needs, run it with
-one or more workers, then write its note.
+"""Running a study: check it and its storage (:func:`prepare_study`), create or resume it in
+its storage, queue what it still needs, run it with one or more workers, then write its note
+(:func:`run_study`); and whether that left it complete (:func:`study_outcome`).
 
 One trial is :mod:`studies.objective`; the sharing of the trials between processes and
 machines is :mod:`studies.workers`; what is shown of them is :mod:`studies.presentation`.
@@ -8,12 +9,15 @@ machines is :mod:`studies.workers`; what is shown of them is :mod:`studies.prese
 from __future__ import annotations
 
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import optuna
 
 from safedrl.errors import UsageError
-from studies.definition import StudyDef, study_name
+from safedrl.training import check_workers
+from studies.definition import StudyDef, find_study, load_study, study_name
 from studies.objective import study_pruner, study_sampler
 from studies.presentation import write_study_note
 from studies.storage import (
@@ -23,9 +27,32 @@ from studies.storage import (
     open_storage,
     study_lock,
 )
-from studies.workers import queue_missing_trials, quiet_optuna, run_workers, sampler_seed, work
+from studies.workers import (
+    queue_missing_trials,
+    quiet_optuna,
+    run_workers,
+    sampler_seed,
+    still_running,
+    unfinished,
+    work,
+)
 
-__all__ = ["DEFAULT_STORAGE", "artifact_dir", "open_storage", "run_study", "study_name"]
+__all__ = ["StudyOutcome", "prepare_study", "run_study", "study_outcome"]
+
+
+def prepare_study(name: str, overrides: dict[str, Any] | None = None,
+                  storage: str | None = None, heartbeat_s: float = DEFAULT_HEARTBEAT_S,
+                  workers: int = 1) -> tuple[StudyDef, str]:
+    """Every check before anything runs: ``name`` (a registered study or a TOML file), the
+    workers, the study with its ``overrides`` (the env included: :func:`load_study`), then the
+    storage, opened (and made) so that an unreachable one fails now. Returns the definition and
+    the storage URL (``storage``, else :data:`DEFAULT_STORAGE`) for :func:`run_study`."""
+    path = find_study(name)
+    check_workers(workers)
+    defn = load_study(path, overrides)
+    url = storage or DEFAULT_STORAGE
+    open_storage(url, heartbeat_s)
+    return defn, url
 
 
 def run_study(defn: StudyDef, storage: str = DEFAULT_STORAGE,
@@ -33,8 +60,7 @@ def run_study(defn: StudyDef, storage: str = DEFAULT_STORAGE,
               workers: int = 1, heartbeat_s: float = DEFAULT_HEARTBEAT_S) -> optuna.Study:
     """Create or resume the study, queue its missing trials and run them with ``workers``
     processes (1: in this process)."""
-    if workers < 1:
-        raise UsageError(f"--workers must be >= 1, got {workers}")
+    check_workers(workers)
     quiet_optuna()
     opened = open_storage(storage, heartbeat_s)
     name = study_name(defn)
@@ -55,6 +81,31 @@ def run_study(defn: StudyDef, storage: str = DEFAULT_STORAGE,
         run_workers(defn, storage, runs_root, heartbeat_s, workers)
     write_study_note(study, defn)
     return study
+
+
+@dataclass(frozen=True)
+class StudyOutcome:
+    """Whether a run of :func:`run_study` left the study complete: ``status`` 0 if so, else 1
+    with ``message`` saying what is missing and what to do."""
+
+    status: int
+    message: str = ""
+
+
+def study_outcome(study: optuna.Study, defn: StudyDef) -> StudyOutcome:
+    """After :func:`run_study`: trials that did not finish (their errors were logged), or
+    trials still marked running by a process this one cannot wait for."""
+    left = unfinished(study, defn)
+    running = still_running(study)  # by a process this one cannot wait for
+    if left > running:
+        return StudyOutcome(1, f"{left - running} trial(s) did not finish (their errors are "
+                               "above); run the same command again to retry them")
+    if running:
+        return StudyOutcome(1, f"{running} trial(s) are still running in another process on "
+                               "this storage (a journal file has no heartbeat: if that process "
+                               "is gone, mark them failed, and the same command runs them "
+                               "again)")
+    return StudyOutcome(0)
 
 
 def _check_budget(study: optuna.Study, defn: StudyDef, name: str) -> None:

@@ -69,7 +69,7 @@ def test_row_sums_the_diagnostics_a_decider_declares_summed_and_shield_steps():
     row = comparison_row([_outcome([1.0], [False], extra=mpc, summed=("mpc_fallbacks",),
                                    columns={"mpc_fallbacks": "MPC fallbacks"})], 0.05)
     assert row["mpc_fallbacks"] == 3 and row["mpc_solves"] == 40 and row["solve_ms_p50"] == 0.9
-    assert row["table_columns"] == {"mpc_fallbacks": "MPC fallbacks"}
+    assert row["diagnostic_columns"] == {"mpc_fallbacks": "MPC fallbacks"}
     shielded = [_outcome([1.0, 1.0], [False, False], seed=s, shield=2,
                          extra={"kind": "agent", "shield": "rule", "fallbacks": s + 1,
                                 "solve_ms_p50": 0.5 + s}, summed=("fallbacks",))

@@ -79,9 +79,23 @@ def test_a_trial_is_certified_in_its_run_folder_and_report_reads_it(in_tmp):
     assert run.path == run_dir
     assert run.certify is not None and run.certify["episodes"] == 3
     assert run.final_eval is not None and run.final_eval["episodes"] == 1
-    # 3 episodes never certify 5 %: the one verdict rule says why not.
+    # 3 episodes never certify 5 %: the one verdict rule says why not, stored with the trial.
     (row,) = trial_rows(study)
     assert row["verdict"] == ("Unsafe" if certify["violations"] else "Uncertified")
+    assert trial.user_attrs["verdict"] == row["verdict"].lower()
+    assert trial.user_attrs["violation_bound"] == certify["violation_bound"]
+
+
+def test_the_table_shows_the_stored_verdict_and_recomputes_an_older_trials():
+    from studies import trial_rows
+
+    study = optuna.create_study(direction="maximize")
+    study.set_user_attr("budget", {"certify_episodes": 100, "epsilon": 0.05})
+    for attrs in ({"violations": [0, 0], "verdict": "safe"},  # as the objective stores it
+                  {"violations": [0, 3]},  # stored before the verdict was: recomputed
+                  {"violations": [0, 0], "verdict": "unsafe"}):  # the stored one wins
+        study.add_trial(optuna.trial.create_trial(value=1.0, user_attrs=attrs))
+    assert [r["verdict"] for r in trial_rows(study)] == ["Safe", "Unsafe", "Unsafe"]
 
 
 def test_interrupted_study_resumes_to_completion(in_tmp, monkeypatch):

@@ -36,9 +36,8 @@ LR = '[space.lr]\nvalues = [1e-3]\n'
 CASES = {
     "epsilon not a number": ('epsilon = "abc"\n' + LR, {},
                              "[study] epsilon must be a number in (0, 1), got 'abc'"),
-    "epsilon above 1": ("epsilon = 5.0\n" + LR, {},
-                        "[study] epsilon must be a number in (0, 1), got 5.0"),
-    "epsilon zero": ("epsilon = 0\n" + LR, {}, "epsilon must be a number in (0, 1)"),
+    "epsilon above 1": ("epsilon = 5.0\n" + LR, {}, "[study] epsilon must lie in (0, 1), got 5.0"),
+    "epsilon zero": ("epsilon = 0\n" + LR, {}, "[study] epsilon must lie in (0, 1), got 0"),
     "description not a string": ("description = 5\n" + LR, {},
                                  "[study] description must be a string, got 5"),
     "study not a table": ("", {"head": "study = 5\n"}, "study must be a table ([study]), got 5"),
@@ -81,7 +80,10 @@ CASES = {
     "certify episodes past the cap": (LR, {"head": HEAD.format(
         agent="ppo", env="cartpole", sampler="grid", trials="").replace(
         "certify_episodes = 3", "certify_episodes = 2000000")},
-        "[study] certify_episodes must be at most 1,000,000"),
+        "[study] certify_episodes must lie in [1, 1,000,000], got 2,000,000"),
+    "no evaluation episodes": (LR, {"head": HEAD.format(
+        agent="ppo", env="cartpole", sampler="grid", trials="").replace(
+        "eval_episodes = 1", "eval_episodes = 0")}, "[study] eval_episodes must be positive, got 0"),
     "a table as a value": ("[space.lr]\nvalues = [{a = 1}]\n", {},
                            "[space.lr] values must be numbers, strings, booleans or lists"),
     "a table in fixed": ("[fixed]\nlr = {a = 1}\n" + LR, {},

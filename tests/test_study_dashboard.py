@@ -7,8 +7,8 @@ import optuna
 import pytest
 
 from safedrl.cli import main
-from safedrl.cli.study import is_loopback, remote_warning
 from safedrl.errors import UsageError
+from studies.dashboard import is_loopback, remote_warning
 
 
 @pytest.mark.parametrize("host", ["127.0.0.1", "127.3.2.1", "::1", "[::1]", "localhost",

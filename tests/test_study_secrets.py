@@ -62,14 +62,13 @@ def test_an_unreachable_storage_error_hides_the_password(in_tmp, capsys):
 
 def test_the_start_line_hides_the_password(in_tmp, capsys, monkeypatch):
     import studies.runner
-    import studies.storage
 
     (in_tmp / "tiny.toml").write_text(textwrap.dedent(TINY))
 
     def stop(*args, **kwargs):
         raise UsageError("stopped by the test")
 
-    monkeypatch.setattr(studies.storage, "open_storage", lambda url, heartbeat_s: None)
+    monkeypatch.setattr(studies.runner, "open_storage", lambda url, heartbeat_s: None)
     monkeypatch.setattr(studies.runner, "run_study", stop)
     assert main(["study", "tiny.toml", "--storage", SECRET_URL]) == 2
     out, err = capsys.readouterr()
@@ -80,11 +79,11 @@ def test_the_start_line_hides_the_password(in_tmp, capsys, monkeypatch):
 def test_the_dashboard_banner_hides_the_password(in_tmp, capsys, monkeypatch):
     import optuna_dashboard
 
-    import studies.storage
+    import studies.dashboard
 
     storage = optuna.storages.RDBStorage("sqlite:///s.db")
     served = {}
-    monkeypatch.setattr(studies.storage, "open_storage", lambda url, *a: storage)
+    monkeypatch.setattr(studies.dashboard, "open_storage", lambda url, *a: storage)
     monkeypatch.setattr(optuna_dashboard, "run_server", lambda s, **kw: served.update(kw))
     assert main(["dashboard", "--storage", SECRET_URL, "--port", str(_port()),
                  "--artifacts", "curves"]) == 0

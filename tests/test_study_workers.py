@@ -23,8 +23,8 @@ import pytest
 from optuna.trial import TrialState
 
 from safedrl.cli import main
-from studies.definition import load_study
-from studies.runner import run_study, study_name
+from studies.definition import load_study, study_name
+from studies.runner import run_study
 from studies.storage import open_storage
 
 PG = os.environ.get("SAFEDRL_TEST_POSTGRES")
@@ -171,7 +171,8 @@ def test_workers_must_be_positive(in_tmp, capsys):
     path = _study_file(in_tmp, "[1e-3]")
     assert main(["study", str(path), "--workers", "0"]) == 2
     err = capsys.readouterr().err
-    assert "--workers must be >= 1" in err and len(err.strip().splitlines()) == 1
+    assert "--workers must be a number of processes >= 1, got 0" in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def _free_port() -> int:

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from envs import alias_of, make_env, resolve_env_id
-from safedrl.app.bind import prepare_run
+from envs import alias_of, resolve_env_id
+from safedrl.app.bind import make_env, prepare_run
 from safedrl.app.deciders import decider_kind, deployed_env, load_decider
 from safedrl.comparison import (
     SeedOutcome,
@@ -31,21 +31,21 @@ from safedrl.comparison import (
 from safedrl.comparison.figures import plot_comparison, plot_seed_curves
 from safedrl.comparison.tables import comparison_markdown, write_comparison_csv
 from safedrl.errors import UsageError
-from safedrl.json_io import to_json
+from safedrl.json_io import write_json
 from safedrl.metrics import read_metrics
 from safedrl.safety import DEFAULT_EPSILON
 from safedrl.seeding import single_thread_torch
 from safedrl.stats import seed_band
 from safedrl.training import (
+    MAX_SEEDS,
     MAX_STEPS,
     build_config,
     check_episodes,
     check_epsilon,
     check_out_folder,
     check_seed,
+    check_workers,
 )
-
-MAX_SEEDS = 1_000  # training seeds per agent: more is a typo, and a job list that never ends
 
 Log = Callable[[str], None]
 
@@ -110,8 +110,7 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
     if not 1 <= seeds <= MAX_SEEDS:
         raise UsageError(f"--seeds must be a number of training seeds in [1, {MAX_SEEDS}], "
                          f"got {seeds}")
-    if workers < 1:
-        raise UsageError(f"--workers must be a number of processes >= 1, got {workers}")
+    check_workers(workers)
     check_seed(seed)
     check_seed(seed + seeds - 1, "--seed + --seeds - 1 (the last training seed)")
     check_epsilon(epsilon)
@@ -149,62 +148,66 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
         jobs += [TrainJob(a, replace(spec, seed=s, run_dir=folder / "runs" / a / f"seed{s}"),
                           episodes, seed, epsilon) for s in train_seeds]
     world = make_env(env)
-    # Built now so that a bad controller, option or checkpoint fails before any training.
-    fixed = {t: load_decider(t, env, world, per_decider[t]) for t in tokens if t not in to_train}
+    try:
+        # Built now so that a bad controller, option or checkpoint fails before any training.
+        fixed = {t: load_decider(t, env, world, per_decider[t])
+                 for t in tokens if t not in to_train}
 
-    if seeds > 1 and not to_train:
-        log(f"safedrl: warning: --seeds {seeds} is for agents trained here, and none is: "
-            "each decider is evaluated once")
-    if jobs and progress:
-        procs = min(workers, len(jobs))
-        log(f"training {', '.join(to_train)} × {_plural(len(train_seeds), 'seed')} "
-            f"({train_steps:,} steps each): {_plural(len(jobs), 'run')} in "
-            f"{_plural(procs, 'process', 'processes')}")
+        if seeds > 1 and not to_train:
+            log(f"safedrl: warning: --seeds {seeds} is for agents trained here, and none is: "
+                "each decider is evaluated once")
+        if jobs and progress:
+            procs = min(workers, len(jobs))
+            log(f"training {', '.join(to_train)} × {_plural(len(train_seeds), 'seed')} "
+                f"({train_steps:,} steps each): {_plural(len(jobs), 'run')} in "
+                f"{_plural(procs, 'process', 'processes')}")
 
-    def on_done(outcome: SeedOutcome, done: int, total: int) -> None:
-        if outcome.result is None:  # shown even without progress: the table leaves it out
-            log(f"safedrl: warning: {outcome.token} seed {outcome.train_seed} "
-                f"{outcome.info['status']} ({outcome.info.get('stop_reason')}); the comparison "
-                "leaves it out")
-        elif progress:
-            r = outcome.result
-            k = sum(ep.violated for ep in r.episodes)
-            mean = sum(r.returns) / len(r.returns)
-            log(f"[{done}/{total}] {outcome.token} seed {outcome.train_seed} done: "
-                f"{outcome.info['train_steps']:,} steps, {outcome.info['wall_s']:.1f} s; "
-                f"{len(r.episodes)} episodes: return {mean:.1f}, violations "
-                f"{k}/{len(r.episodes)}")
+        def on_done(outcome: SeedOutcome, done: int, total: int) -> None:
+            if outcome.result is None:  # shown even without progress: the table leaves it out
+                log(f"safedrl: warning: {outcome.token} seed {outcome.train_seed} "
+                    f"{outcome.info['status']} ({outcome.info.get('stop_reason')}); the "
+                    "comparison leaves it out")
+            elif progress:
+                r = outcome.result
+                k = sum(ep.violated for ep in r.episodes)
+                mean = sum(r.returns) / len(r.returns)
+                log(f"[{done}/{total}] {outcome.token} seed {outcome.train_seed} done: "
+                    f"{outcome.info['train_steps']:,} steps, {outcome.info['wall_s']:.1f} s; "
+                    f"{len(r.episodes)} episodes: return {mean:.1f}, violations "
+                    f"{k}/{len(r.episodes)}")
 
-    single_thread_torch()
-    trained = run_training(jobs, workers, on_done)
-    outcomes = {t: [o for o in trained if o.token == t] for t in to_train}
-    # Controllers run here, after the training, so that their decision times (and an MPC's
-    # deadline) are not measured against our own training processes.
-    for token, (decider, extra) in fixed.items():
-        outcome = evaluate_fixed(token, decider, deployed_env(world, decider, env), episodes,
-                                 seed, env, extra)
-        if "checkpoint" in extra:
-            metrics = Path(extra["checkpoint"]).parent / "metrics.csv"
-            if metrics.is_file():
-                outcome.curve = read_metrics(metrics)
-        outcomes[token] = [outcome]
+        single_thread_torch()
+        trained = run_training(jobs, workers, on_done)
+        outcomes = {t: [o for o in trained if o.token == t] for t in to_train}
+        # Controllers run here, after the training, so that their decision times (and an MPC's
+        # deadline) are not measured against our own training processes.
+        for token, (decider, extra) in fixed.items():
+            outcome = evaluate_fixed(token, decider, deployed_env(world, decider, env), episodes,
+                                     seed, env, extra)
+            if "checkpoint" in extra:
+                metrics = Path(extra["checkpoint"]).parent / "metrics.csv"
+                if metrics.is_file():
+                    outcome.curve = read_metrics(metrics)
+            outcomes[token] = [outcome]
 
-    if thresholds is None:
-        threshold = world.spec.reward_threshold if world.spec else None
-        thresholds = [threshold] if threshold is not None else []
-    rows = []
-    for t in tokens:
-        if all(o.result is None for o in outcomes[t]):
-            log(f"safedrl: warning: {t}: no training seed finished; it is left out of the "
-                "comparison (see its run folders)")
-            continue
-        rows.append(comparison_row(outcomes[t], epsilon, thresholds))
+        if thresholds is None:
+            threshold = world.spec.reward_threshold if world.spec else None
+            thresholds = [threshold] if threshold is not None else []
+        rows = []
+        for t in tokens:
+            if all(o.result is None for o in outcomes[t]):
+                log(f"safedrl: warning: {t}: no training seed finished; it is left out of the "
+                    "comparison (see its run folders)")
+                continue
+            rows.append(comparison_row(outcomes[t], epsilon, thresholds))
 
-    title = _title(env, episodes, seed, train_steps if to_train else None, train_seeds)
-    notes = _notes(workers, parallel)
-    result = Comparison(title, rows, notes, folder, outcomes=outcomes)
-    _write(result, tokens, thresholds, epsilon)
-    return result
+        title = _title(env, episodes, seed, train_steps if to_train else None, train_seeds)
+        notes = _notes(workers, parallel)
+        result = Comparison(title, rows, notes, folder, outcomes=outcomes)
+        _write(result, tokens, thresholds, epsilon)
+        return result
+    finally:
+        world.close()
 
 
 def _write(result: Comparison, tokens: Sequence[str], thresholds: Sequence[float],
@@ -214,7 +217,7 @@ def _write(result: Comparison, tokens: Sequence[str], thresholds: Sequence[float
     write_comparison_csv(rows, out / "compare.csv")
     (out / "compare.md").write_text(f"# {result.title}\n\n" + comparison_markdown(rows)
                                     + "".join(f"\n{n}\n" for n in result.notes))
-    (out / "compare.json").write_text(to_json(rows, indent=2) + "\n")
+    write_json(out / "compare.json", rows)
     plot_comparison(rows, out / "compare.png", title=result.title)
     result.saved = ["compare.csv", "compare.md", "compare.json", "compare.png"]
     # The band is over the seeds that finished: one that diverged would cut it short.

@@ -9,9 +9,10 @@ from typing import Any, Literal
 
 import gymnasium as gym
 
-from controllers import CONTROLLERS, GENERIC, is_controller, make_controller
+from controllers import CONTROLLERS, GENERIC, is_controller
 from envs import resolve_env_id
 from safedrl.agents import AGENTS
+from safedrl.app.bind import make_controller
 from safedrl.checkpoint import load_agent
 from safedrl.errors import UsageError
 from safedrl.shield import deploy

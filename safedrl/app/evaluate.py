@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from envs import make_env
+from safedrl.app.bind import make_env
 from safedrl.app.deciders import deployed_env, load_decider
 from safedrl.evaluation import EvalResult, evaluate
 from safedrl.seeding import seed_everything, single_thread_torch

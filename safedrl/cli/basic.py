@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import textwrap
 
 from safedrl.cli.common import count, overrides
 
@@ -46,7 +47,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 def cmd_list(args: argparse.Namespace) -> int:
     import gymnasium as gym
 
-    from controllers import CONTROLLERS
+    from controllers import CONTROLLERS, controller_options
     from envs import ENVS
     from safedrl.agents import AGENTS
     from studies import STUDIES
@@ -62,9 +63,13 @@ def cmd_list(args: argparse.Namespace) -> int:
         presets = f"  presets: {', '.join(cls.presets)}" if cls.presets else ""
         doc = (sys.modules[cls.__module__].__doc__ or "").strip().splitlines()[0]
         print(f"  {name:<14} {doc}{presets}")
-    print("controllers (kind; envs):")
+    print("controllers (kind; envs; options for --set, with their defaults):")
     for name, cls in CONTROLLERS.items():
         print(f"  {name:<14} {cls.kind}; {', '.join(cls.envs)}")
+        options = controller_options(name, cls.envs[0])
+        if options:
+            print(textwrap.fill(", ".join(f"{k}={v}" for k, v in options.items()), 96,
+                                initial_indent=" " * 17, subsequent_indent=" " * 17))
     print("studies:")
     import tomllib
 
@@ -100,7 +105,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from safedrl.app.evaluate import evaluate_decider
-    from safedrl.comparison.tables import print_table
+    from safedrl.comparison.tables import print_eval_table
     from safedrl.json_io import to_json
     from safedrl.training import check_epsilon
 
@@ -111,6 +116,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.json:
         print(to_json(summary))
     else:
-        print_table([summary], title=f"{args.decider} on {args.env}, {args.episodes} episodes "
+        print_eval_table([summary], title=f"{args.decider} on {args.env}, {args.episodes} episodes "
                     f"from seed {args.seed}")
     return 0

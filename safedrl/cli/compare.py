@@ -83,7 +83,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                             [t for t in tokens if kinds[t] == "controller"])
     result = compare(args.env, tokens, episodes=args.episodes, seed=args.seed,
                      train_steps=args.train_steps, seeds=args.seeds, workers=args.workers,
-                     options=options, presets=presets, thresholds=args.thresholds,
+                     options=options, presets=presets, thresholds=args.thresholds or None,
                      epsilon=args.epsilon, eval_every=args.eval_every,
                      eval_episodes=args.eval_episodes, out=args.out, progress=not args.quiet)
     if args.json:

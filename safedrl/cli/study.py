@@ -5,10 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 from safedrl.cli.common import count
-from safedrl.errors import UsageError
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -59,23 +57,15 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
 def cmd_study(args: argparse.Namespace) -> int:
     from safedrl.style import terminal
-    from studies.definition import find_study, load_study, study_name
-    from studies.presentation import best_safe_line, trials_table, write_trials_table
-    from studies.runner import run_study
-    from studies.storage import DEFAULT_STORAGE, mask_url, open_storage
-    from studies.workers import still_running, unfinished
+    from studies.definition import study_name
+    from studies.presentation import best_safe_line, start_line, trials_table
+    from studies.runner import prepare_study, run_study, study_outcome
 
-    path = find_study(args.name)
-    if args.workers < 1:
-        raise UsageError(f"--workers must be >= 1, got {args.workers}")
-    # Every check of the study, the env included, before the storage is opened (and made).
-    defn = load_study(path, {"agent": args.agent, "env": args.env, "steps": args.steps,
-                             "seeds": args.seeds, "trials": args.trials})
-    url = args.storage or DEFAULT_STORAGE
-    open_storage(url, args.heartbeat)  # unreachable storage: fail before anything runs
-    print(f"study {study_name(defn)}: {defn.n_trials} trials × {defn.seeds} seed(s) × "
-          f"{defn.steps:,} steps, {args.workers} worker(s), storage {mask_url(url)}",
-          file=sys.stderr)
+    defn, url = prepare_study(args.name, {"agent": args.agent, "env": args.env,
+                                          "steps": args.steps, "seeds": args.seeds,
+                                          "trials": args.trials},
+                              args.storage, args.heartbeat, args.workers)
+    print(start_line(defn, url, args.workers), file=sys.stderr)
     start = time.perf_counter()
     study = run_study(defn, url, runs_root=args.runs, progress=not args.quiet,
                       workers=args.workers, heartbeat_s=args.heartbeat)
@@ -83,90 +73,18 @@ def cmd_study(args: argparse.Namespace) -> int:
     terminal().print(trials_table(study, f"{study_name(defn)} ({wall:.0f} s this run)"))
     print(best_safe_line(study, defn.epsilon))
     if args.report is not None:
-        from studies.figures import write_figures
+        from studies.figures import write_report
 
-        out = Path(args.report) if args.report else (
-            Path(args.runs) / study_name(defn).replace(":", "_") / "report")
-        files = write_trials_table(study, out) + write_figures(study, out)
+        files = write_report(study, defn, args.runs, args.report)
         print("report: " + ", ".join(str(f) for f in files))
-    left = unfinished(study, defn)
-    running = still_running(study)  # by a process this one cannot wait for
-    if left > running:
-        print(f"safedrl: {left - running} trial(s) did not finish (their errors are above); "
-              "run the same command again to retry them", file=sys.stderr)
-        return 1
-    if running:
-        print(f"safedrl: {running} trial(s) are still running in another process on this "
-              "storage (a journal file has no heartbeat: if that process is gone, mark them "
-              "failed, and the same command runs them again)", file=sys.stderr)
-        return 1
-    return 0
+    outcome = study_outcome(study, defn)
+    if outcome.message:
+        print(f"safedrl: {outcome.message}", file=sys.stderr)
+    return outcome.status
 
 
 def cmd_dashboard(args: argparse.Namespace) -> int:
-    from studies.storage import DEFAULT_STORAGE, artifact_dir, local_file, mask_url, open_storage
+    from studies.dashboard import serve_dashboard
 
-    warning = remote_warning(args.host, args.allow_remote)  # before anything is opened
-    url = args.storage or DEFAULT_STORAGE
-    local = local_file(url)
-    if local is not None and not local.is_file():
-        raise UsageError(f"no study storage at {mask_url(url)!r}: run `safedrl study …` first, "
-                         "or give --storage")
-    if not 0 < args.port < 65536:
-        raise UsageError(f"--port must lie in 1..65535, got {args.port}")
-    import socket
-
-    try:  # fail in one line now, before the server prints that it is listening
-        with socket.create_server((args.host, args.port)):
-            pass
-    except OSError as exc:
-        raise UsageError(f"cannot serve on {args.host}:{args.port}: {exc.strerror or exc}"
-                         ) from None
-    storage = open_storage(url)
-    from optuna.artifacts import FileSystemArtifactStore
-    from optuna_dashboard import run_server
-
-    artifacts = Path(args.artifacts) if args.artifacts else artifact_dir(url)
-    artifacts.mkdir(parents=True, exist_ok=True)
-    if warning:
-        print(f"safedrl: warning: {warning}", file=sys.stderr)
-    where = f"[{args.host}]" if ":" in args.host else args.host  # an IPv6 address
-    print(f"optuna-dashboard on http://{where}:{args.port}/ (storage {mask_url(url)}, "
-          f"curves in {artifacts}); Ctrl-C stops it", file=sys.stderr)
-    try:
-        run_server(storage, host=args.host, port=args.port,
-                   artifact_store=FileSystemArtifactStore(str(artifacts)))
-    except OSError as exc:
-        raise UsageError(f"cannot serve on {args.host}:{args.port}: {exc.strerror or exc}"
-                         ) from None
+    serve_dashboard(args.storage, args.host, args.port, args.artifacts, args.allow_remote)
     return 0
-
-
-def is_loopback(host: str) -> bool:
-    """127.0.0.0/8, ::1 (also as ::ffff:127.x.y.z) or localhost: reachable from this machine
-    only."""
-    import ipaddress
-
-    if host.lower().rstrip(".") == "localhost":
-        return True
-    try:
-        address = ipaddress.ip_address(host.strip("[]"))
-    except ValueError:  # another host name: it may resolve to anything
-        return False
-    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
-        address = address.ipv4_mapped
-    return address.is_loopback
-
-
-def remote_warning(host: str, allow_remote: bool) -> str | None:
-    """None for a loopback --host; the warning to print for another one with
-    --allow-remote; a UsageError without it (optuna-dashboard has no authentication)."""
-    if is_loopback(host):
-        return None
-    risk = ("optuna-dashboard has no login: anyone who can reach this port can change and "
-            "delete studies")
-    if not allow_remote:
-        raise UsageError(f"--host {host!r} is not a loopback address and {risk}; look from "
-                         "elsewhere through an SSH tunnel (ssh -L 8080:127.0.0.1:8080 "
-                         "user@machine), or add --allow-remote to serve it there anyway")
-    return f"serving on {host} to the network: {risk}"

@@ -9,17 +9,15 @@ from pathlib import Path
 from typing import Any
 
 from safedrl.comparison.tables import fmt_return
-from safedrl.style import verdict_colour
+from safedrl.safety import DEFAULT_EPSILON
+from safedrl.style import pyplot, verdict_colour
 
 
 def plot_comparison(summaries: Sequence[Mapping[str, Any]], path: str | Path,
                     title: str = "") -> None:
     """Return with its 95 % interval per decider (left; one dot per training seed) next to the
     bound on P(violation) with the ε line (right; the bar's colour is the verdict)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from matplotlib.patches import Patch
 
     names = [s["decider"] for s in summaries]
@@ -96,14 +94,13 @@ def plot_seed_curves(bands: Mapping[str, Mapping[str, Sequence[Sequence[float]]]
                      path: str | Path, title: str = "", threshold: float | None = None,
                      levels: Mapping[str, float] | None = None,
                      bound_levels: Mapping[str, float] | None = None,
-                     epsilon: float = 0.05) -> None:
+                     epsilon: float = DEFAULT_EPSILON, subtitle: str | None = None) -> None:
     """Learning curves over training seeds: for each agent, ``bands[name][key]`` is
     (steps, mean, min, max) of ``key`` ("return_mean", "violation_bound") over its seeds,
-    drawn as the mean with a min–max band; controllers are horizontal lines at their level."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    drawn as the mean with a min–max band; controllers are horizontal lines at their level.
+    A single run's ``learning_curve.png`` is the same figure with one seed (``subtitle=""``:
+    no legend of bands to explain)."""
+    plt = pyplot()
 
     fig, (ax_r, ax_c) = plt.subplots(2, 1, figsize=(9.5, 6.5), sharex=True,
                                      gridspec_kw={"height_ratios": [3, 2]})
@@ -123,8 +120,11 @@ def plot_seed_curves(bands: Mapping[str, Mapping[str, Sequence[Sequence[float]]]
     if threshold is not None:
         ax_r.axhline(threshold, color="grey", lw=0.8, label=f"threshold {threshold:g}")
     ax_r.set_ylabel("evaluation return")
-    ax_r.set_title("agents: mean over training seeds, band min–max (training evaluations); "
-                   "controllers: level on the compared episodes", fontsize=9)
+    if subtitle is None:
+        subtitle = ("agents: mean over training seeds, band min–max (training evaluations); "
+                    "controllers: level on the compared episodes")
+    if subtitle:
+        ax_r.set_title(subtitle, fontsize=9)
     # Outside the axes: inside, a legend hides whichever curve sits in its corner.
     ax_r.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     ax_r.grid(alpha=0.3)

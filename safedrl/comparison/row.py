@@ -26,7 +26,7 @@ def comparison_row(outcomes: Sequence[SeedOutcome], epsilon: float,
     not reached). ValueError when no seed is left to pool. ``shield_interventions`` is None
     where no shield applies. The decider's diagnostics are kept whole for a single evaluation;
     over seeds, those it declares summed (``safedrl.decider.Decider``) add up, and the row's
-    ``table_columns`` are the ones it asks the table to show.
+    ``diagnostic_columns`` are the ones it asks the table to show.
     ``interactions`` maps each threshold to the median over seeds (None: not reached), with
     ``interactions_reached`` seeds out of ``seeds`` and the per-seed values beside them.
     """
@@ -61,10 +61,11 @@ def comparison_row(outcomes: Sequence[SeedOutcome], epsilon: float,
             row[key] = results[0].extra[key]
     row.pop("train_seed", None)
     row.pop("run_dir", None)
-    for key in dict.fromkeys(k for r in results for k in r.summed):
+    for key in dict.fromkeys(k for r in results for k in r.summed_diagnostics):
         if all(isinstance(r.extra.get(key), int) for r in results):
             row[key] = sum(r.extra[key] for r in results)
-    row["table_columns"] = {k: v for r in results for k, v in r.columns.items()}
+    row["diagnostic_columns"] = {k: title for r in results
+                                 for k, title in r.diagnostic_columns.items()}
     shielded = bool(row.get("shield"))
     row.update({
         "decider": token,

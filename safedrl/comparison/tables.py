@@ -9,14 +9,16 @@ from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from safedrl.style import fmt_number, markdown_table, terminal
 
-# (column title, formatter of one summary dict)
-COLUMNS: list[tuple[str, Any]] = [
+Cell = Callable[[Mapping[str, Any]], str]
+
+# ``safedrl eval``'s table of one decider's summary: (column title, cell of the summary)
+EVAL_COLUMNS: list[tuple[str, Cell]] = [
     ("decider", lambda s: s["decider"]),
     ("episodes", lambda s: str(s["episodes"])),
     ("return", lambda s: f"{s['return_mean']:.1f} ± "
@@ -38,35 +40,18 @@ def _convergence_columns(summaries: Sequence[Mapping[str, Any]]) -> list[str]:
     return keys
 
 
-def table_rows(summaries: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
-    """Header and formatted rows of the comparison table."""
-    conv = _convergence_columns(summaries)
-    header = [c for c, _ in COLUMNS] + [f"steps to {k}" for k in conv]
-    rows = []
-    for s in summaries:
-        row = [fmt(s) for _, fmt in COLUMNS]
-        inter = s.get("interactions") or {}
-        for k in conv:
-            if k not in inter:
-                row.append("—")  # not an agent, or not measured
-            else:
-                row.append("not reached" if inter[k] is None else f"{inter[k]:,}")
-        rows.append(row)
-    return header, rows
-
-
-def print_table(summaries: Sequence[Mapping[str, Any]], title: str = "") -> None:
+def print_eval_table(summaries: Sequence[Mapping[str, Any]], title: str = "") -> None:
+    """``safedrl eval``'s table: one row per :meth:`~safedrl.evaluation.EvalResult.summary`."""
     from rich.table import Table
 
-    header, rows = table_rows(summaries)
+    header = [c for c, _ in EVAL_COLUMNS]
     table = Table(title=title or None)
     for h in header:
-        # The interval stays on one line; when 160 columns are short, the headers and the
-        # convergence cells ("not reached (0/3)") wrap instead.
+        # The interval stays on one line; when 160 columns are short, the other headers wrap.
         table.add_column(h, justify="left" if h == "decider" else "right",
                          no_wrap=h.startswith("return"))
-    for row in rows:
-        table.add_row(*row)
+    for s in summaries:
+        table.add_row(*[cell(s) for _, cell in EVAL_COLUMNS])
     terminal().print(table)
 
 
@@ -80,7 +65,7 @@ def _ms(x: float) -> str:
     """Three significant figures, down to the microsecond."""
     if math.isnan(x):
         return "n/a"
-    return f"{x:.3f}" if x < 1 else f"{x:.2f}" if x < 10 else f"{x:.1f}"
+    return fmt_number(x, ".3f" if x < 1 else ".2f" if x < 10 else ".1f")
 
 
 def _seeds_cell(s: Mapping[str, Any]) -> str:
@@ -111,7 +96,7 @@ def comparison_rows(summaries: Sequence[Mapping[str, Any]]
     eps = {s["epsilon"] for s in summaries}
     scale = max((abs(s["return_mean"]) for s in summaries
                  if not math.isnan(s["return_mean"])), default=0.0)
-    columns: list[tuple[str, Any]] = [
+    columns: list[tuple[str, Cell]] = [
         ("decider", lambda s: s["decider"]),
         ("seeds", _seeds_cell),
         ("return [95% CI]", lambda s: f"{fmt_return(s['return_mean'], scale)} "
@@ -191,8 +176,8 @@ COMPARISON_CSV_FIELDS = [
 
 def _declared_columns(summaries: Sequence[Mapping[str, Any]]) -> dict[str, str]:
     """Key → title of the diagnostics the deciders ask the table to show, in first-seen order
-    (``table_columns`` of :func:`safedrl.comparison.comparison_row`)."""
-    return {k: v for s in summaries for k, v in (s.get("table_columns") or {}).items()}
+    (``diagnostic_columns`` of :func:`safedrl.comparison.comparison_row`)."""
+    return {k: v for s in summaries for k, v in (s.get("diagnostic_columns") or {}).items()}
 
 
 def write_comparison_csv(summaries: Sequence[Mapping[str, Any]], path: str | Path) -> None:

@@ -13,7 +13,8 @@ Statistical choices, stated once here and in the tables' legends:
   evaluations it made before it stopped, censored at its budget when it had not converged (to
   leave it out would keep only the seeds that survived). It has nothing to certify, so in the
   safety cell it is an uncertified seed. A cell needs one finished seed (compare leaves out a
-  decider without one); interrupted and pruned runs are unfinished work, left out of both.
+  decider without one); interrupted and pruned runs are unfinished work: left out of Table 1,
+  and, like every seed that did not finish, they keep the safety cell from Safe.
 - IQM, the interquartile mean of Agarwal et al. (2021): the mean of the middle 50 % of the seeds
   after dropping the lowest and the highest ⌊K/4⌋ (``scipy.stats.trim_mean(x, 0.25)``, as in
   their ``rliable``). It is exact when every censored seed falls in the dropped top quarter;

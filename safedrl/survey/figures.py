@@ -7,29 +7,19 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from safedrl.style import NO_EVALUATION, NOT_RUN, VERDICT_COLOURS
+from safedrl.style import NO_EVALUATION, NOT_RUN, VERDICT_COLOURS, pyplot
 from safedrl.survey.cells import SurveyReport
 from safedrl.survey.tables import env_header, missing_text
-
-
-def _pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def plot_interactions(report: SurveyReport, path: str | Path) -> None:
     """One panel per env: a bar per agent at its IQM with the IQM's 95 % CI, the median as a
     diamond; a hatched bar is only a lower bound; cells without a number are written, not
     drawn."""
-    plt = _pyplot()
+    plt = pyplot()
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -110,7 +100,7 @@ def plot_interactions(report: SurveyReport, path: str | Path) -> None:
 
 def plot_safety(report: SurveyReport, path: str | Path) -> None:
     """Agents × envs coloured by verdict, each cell annotated with k/n, the bound and source."""
-    plt = _pyplot()
+    plt = pyplot()
     from matplotlib.colors import to_rgb
     from matplotlib.patches import Patch
 

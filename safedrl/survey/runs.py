@@ -3,7 +3,7 @@ what was passed over.
 
 A run folder holds ``summary.json`` (written by the training loop), optionally ``config.json``
 (the resolved agent config, its preset and evaluation interval) and ``certify.json`` (N seeded
-episodes from ``safedrl compare``). Nothing here computes a statistic.
+episodes, from ``safedrl compare`` or a study trial). Nothing here computes a statistic.
 
 Which runs count, as in ``safedrl compare``: a finished run counts everywhere; a *diverged* run
 is a result (the agent's training broke down), so it counts in Table 1 with the interactions to
