@@ -114,13 +114,25 @@ def compute_indicator_gae(first_entry: np.ndarray, cost_values: np.ndarray,
 
 
 class RolloutBuffer:
-    """One rollout of ``n_steps`` on-policy steps, with reward and cost values for GAE."""
+    """One rollout of ``n_steps`` on-policy steps, with reward and cost values for GAE.
+
+    With ``lanes`` > 1 (one per env stepped together) lane k owns the consecutive slots
+    [k·m, (k+1)·m), m = ``n_steps / lanes``, and fills them in its env's own order: each lane is
+    one env's stretch of steps. A lane's last slot is treated like the rollout's end (its next
+    value is explicit and GAE's recursion is cut there), so nothing flows from one env's steps
+    into another's. With one lane this is exactly the single-env buffer.
+    """
 
     def __init__(self, n_steps: int, obs_shape: tuple[int, ...], action_shape: tuple[int, ...],
-                 action_dtype: np.dtype | type = np.float32):
+                 action_dtype: np.dtype | type = np.float32, lanes: int = 1):
         if n_steps <= 0:
             raise ValueError(f"n_steps must be positive, got {n_steps}")
+        if lanes <= 0 or n_steps % lanes:
+            raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of the number "
+                             f"of lanes ({lanes})")
         self.n_steps = int(n_steps)
+        self.lanes = int(lanes)
+        self.lane_size = self.n_steps // self.lanes
         self.obs = np.zeros((n_steps, *obs_shape), dtype=np.float32)
         self.actions = np.zeros((n_steps, *action_shape), dtype=action_dtype)
         self.log_probs = np.zeros(n_steps, dtype=np.float32)
@@ -131,17 +143,32 @@ class RolloutBuffer:
         self.next_values = np.zeros(n_steps, dtype=np.float32)
         self.next_cost_values = np.zeros(n_steps, dtype=np.float32)
         self.episode_ends = np.zeros(n_steps, dtype=np.float32)
-        self.pos = 0
+        # The last slot of every lane but the final one: where one env's stretch stops and the
+        # next env's begins (the final slot is the rollout's end, handled as it always was).
+        self.lane_cuts = np.zeros(n_steps, dtype=bool)
+        self.lane_cuts[self.lane_size - 1:-1:self.lane_size] = True
+        self.lane_pos = [0] * self.lanes  # slots filled in each lane
+        self.pos = 0  # slots filled in all
 
     @property
     def full(self) -> bool:
         return self.pos >= self.n_steps
 
+    def lane_full(self, lane: int = 0) -> bool:
+        return self.lane_pos[lane] >= self.lane_size
+
+    def next_slot(self, lane: int = 0) -> int:
+        """The slot the lane's next ``add`` fills."""
+        if self.lane_pos[lane] >= self.lane_size:
+            raise IndexError("rollout buffer is full; call reset() after the update"
+                             if self.lanes == 1 else
+                             f"lane {lane} of the rollout buffer is full; call reset() after "
+                             "the update")
+        return lane * self.lane_size + self.lane_pos[lane]
+
     def add(self, obs, action, log_prob: float, reward: float, cost: float, value: float,
-            cost_value: float) -> None:
-        if self.full:
-            raise IndexError("rollout buffer is full; call reset() after the update")
-        i = self.pos
+            cost_value: float, lane: int = 0) -> None:
+        i = self.next_slot(lane)
         self.obs[i] = obs
         self.actions[i] = action
         self.log_probs[i] = log_prob
@@ -151,35 +178,42 @@ class RolloutBuffer:
         self.cost_values[i] = cost_value
         # Until told otherwise the next state's value is the next stored step's value.
         self.episode_ends[i] = 0.0
+        self.lane_pos[lane] += 1
         self.pos += 1
 
-    def set_next_values(self, value: float, cost_value: float, episode_end: bool) -> None:
-        """Fix V(s_{t+1}) for the last added step: at an episode end or the rollout's end."""
-        i = self.pos - 1
+    def set_next_values(self, value: float, cost_value: float, episode_end: bool,
+                        lane: int = 0) -> None:
+        """Fix V(s_{t+1}) for the lane's last added step: at an episode end or the lane's
+        (the rollout's) end."""
+        i = lane * self.lane_size + self.lane_pos[lane] - 1
         self.next_values[i] = value
         self.next_cost_values[i] = cost_value
         self.episode_ends[i] = float(episode_end)
 
     def compute(self, gamma: float, lam: float, cost_gamma: float | None = None,
                 cost_lam: float | None = None) -> dict[str, np.ndarray]:
-        """Advantages and returns for reward and for cost over the filled rollout."""
+        """Advantages and returns for reward and for cost over the filled rollout, and
+        ``ends``: where GAE's recursion was cut (episode ends and lane ends)."""
         n = self.pos
-        # Steps inside an episode take the next stored step's value.
+        if self.lanes > 1 and not self.full:
+            # Partly filled lanes leave gaps between them: only a full rollout is contiguous.
+            raise ValueError("a rollout buffer of several lanes is computed only when full")
+        # Steps inside an episode take the next stored step's value; the ends of episodes,
+        # of lanes and of the rollout keep the explicit one.
         nv = self.next_values[:n].copy()
         ncv = self.next_cost_values[:n].copy()
-        inside = self.episode_ends[: n - 1] == 0.0
-        explicit = np.zeros(n, dtype=bool)
+        explicit = (self.episode_ends[:n] != 0.0) | self.lane_cuts[:n]
         explicit[-1] = True
-        explicit[: n - 1] = ~inside
         nv[:-1] = np.where(explicit[:-1], nv[:-1], self.values[1:n])
         ncv[:-1] = np.where(explicit[:-1], ncv[:-1], self.cost_values[1:n])
-        adv, ret = compute_gae(self.rewards[:n], self.values[:n], nv, self.episode_ends[:n],
-                               gamma, lam)
-        cadv, cret = compute_gae(self.costs[:n], self.cost_values[:n], ncv, self.episode_ends[:n],
+        ends = np.maximum(self.episode_ends[:n], self.lane_cuts[:n].astype(np.float32))
+        adv, ret = compute_gae(self.rewards[:n], self.values[:n], nv, ends, gamma, lam)
+        cadv, cret = compute_gae(self.costs[:n], self.cost_values[:n], ncv, ends,
                                  gamma if cost_gamma is None else cost_gamma,
                                  lam if cost_lam is None else cost_lam)
         return {"advantages": adv, "returns": ret, "cost_advantages": cadv, "cost_returns": cret,
-                "next_values": nv, "next_cost_values": ncv}
+                "next_values": nv, "next_cost_values": ncv, "ends": ends}
 
     def reset(self) -> None:
+        self.lane_pos = [0] * self.lanes
         self.pos = 0

@@ -51,6 +51,7 @@ from safedrl.reproducible import kernel_record
 from safedrl.safety import DEFAULT_EPSILON, EpisodeStats
 from safedrl.seeding import seed_everything, single_thread_torch
 from safedrl.shield import BackupMaker, deploy, shield_name
+from safedrl.vector import MAX_ENVS, close_quietly, make_vector_env, transitions
 
 EVAL_SEED = 1_000_000  # evaluation episodes use fixed seeds, apart from any training seed
 LOG_EVERY = 1_000  # env steps between TensorBoard points of the agent's diagnostics
@@ -95,6 +96,7 @@ class RunSpec:
     tensorboard: bool = True
     threshold: float | None = None
     backup_maker: BackupMaker | None = None
+    envs: int = 1  # copies of the env stepped together (safedrl.vector)
 
     def make_env(self) -> gym.Env:
         """One env of this run: shielded by the backup controller when the config says so."""
@@ -130,6 +132,11 @@ def check_episodes(episodes: int, flag: str = "--episodes") -> None:
         raise UsageError(f"{flag} must be positive, got {episodes}")
     if episodes > MAX_EPISODES:
         raise UsageError(f"{flag} must lie in [1, {MAX_EPISODES:,}], got {episodes:,}")
+
+
+def check_envs(envs: int, flag: str = "--envs") -> None:
+    if not 1 <= envs <= MAX_ENVS:
+        raise UsageError(f"{flag} must be a number of envs in [1, {MAX_ENVS}], got {envs}")
 
 
 def check_workers(workers: int, flag: str = "--workers") -> None:
@@ -189,7 +196,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                 overrides: dict[str, Any] | None = None, preset: str | None = None,
                 out: str | Path | None = None, runs_root: str | Path = "runs",
                 eval_every: int | None = None, eval_episodes: int = 10,
-                progress: bool = True, tensorboard: bool = True,
+                progress: bool = True, tensorboard: bool = True, envs: int = 1,
                 *, env_maker: EnvMaker, backup_maker: BackupMaker | None = None) -> RunSpec:
     """Check every input of a run and choose its folder; raises UsageError on bad input."""
     if steps <= 0:
@@ -197,10 +204,14 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     if steps > MAX_STEPS:
         raise UsageError(f"--steps must be at most {MAX_STEPS:,} env steps, got {steps:.3g}")
     check_seed(seed)
+    check_envs(envs)
     check_episodes(eval_episodes, "--eval-episodes")
     if eval_every is not None and eval_every <= 0:
         raise UsageError(f"--eval-every must be positive, got {eval_every}")
     config = build_config(agent, overrides, preset)
+    envs_problem = AGENTS[agent].envs_problem(config, envs)
+    if envs_problem:
+        raise UsageError(envs_problem)
     shield = shield_name(config)
     if shield and backup_maker is None:
         raise UsageError(f"shield={shield!r} needs a backup controller, and this caller "
@@ -240,7 +251,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
         every = steps
     return RunSpec(agent, env, env_id, steps, seed, config, preset, run_dir, every,
                    eval_episodes, env_maker, progress=progress, tensorboard=tensorboard,
-                   threshold=threshold, backup_maker=backup_maker)
+                   threshold=threshold, backup_maker=backup_maker, envs=envs)
 
 
 @dataclass
@@ -326,16 +337,20 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     config_dict = config_to_dict(spec.config)
     (run_dir / "config.json").write_text(to_json({
         "agent": spec.agent, "env": spec.env, "env_id": spec.env_id, "seed": spec.seed,
-        "steps": spec.steps, "preset": spec.preset, "eval_every": spec.eval_every,
+        "steps": spec.steps, "envs": spec.envs, "preset": spec.preset,
+        "eval_every": spec.eval_every,
         "eval_episodes": spec.eval_episodes, "eval_seed": EVAL_SEED,
         "reward_threshold": spec.threshold, "config": config_dict,
         # Another CPU type can train the same seed to another policy: say which ran this.
         "kernels": kernel_record()}, indent=2) + "\n")
 
-    env = spec.make_env()
+    # The run's envs (one by default) step together; evaluation has an env of its own.
+    env = make_vector_env(spec.make_env, spec.envs)
     eval_env = spec.make_env()
-    agent = AGENTS[spec.agent](env.observation_space, env.action_space, spec.config, spec.seed)
-    env.action_space.seed(spec.seed)
+    agent = AGENTS[spec.agent](env.single_observation_space, env.single_action_space,
+                               spec.config, spec.seed)
+    agent.use_envs(spec.envs)
+    env.single_action_space.seed(spec.seed)
 
     # Each CSV is flushed with its header and at every evaluation: a run killed outright
     # (kill -9, the machine's power) keeps every row up to its last evaluation.
@@ -409,50 +424,57 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     interrupts.install()
     try:
         try:
-            obs, _ = env.reset(seed=spec.seed)
-            episode = EpisodeStats()
-            for step in range(1, spec.steps + 1):
-                action = agent.act(obs, explore=True)
-                next_obs, reward, terminated, truncated, info = env.step(action)
-                episode.record(reward, info)
-                # Under a shield the agent learns from the action that was executed.
-                executed = info.get("executed_action", action)
-                logs = agent.observe(obs, executed, float(reward), float(info["cost"]),
-                                     next_obs, terminated, truncated)
-                if "shield" in info:
-                    log_sums["shield_rate"] += info["shield"]
-                    log_counts["shield_rate"] += 1
-                for key, value in logs.items():
-                    if not math.isfinite(value):
-                        # An infinite value, or a NaN loss, means nothing learned after it
-                        # counts; a NaN elsewhere is an agent's "not measured yet" (a violation
-                        # rate before any episode has ended) and is left out of the means.
-                        if math.isinf(value) or "loss" in key:
-                            raise _Stop("diverged", f"non-finite {key} ({value}) at step {step}")
-                        continue
-                    log_sums[key] += value
-                    log_counts[key] += 1
-                if terminated or truncated:
-                    train_episodes += 1
-                    episodes_csv.writerow([step, episode.ret, episode.length, episode.cost,
-                                           int(episode.violated)])
-                    recent_returns.append(episode.ret)
-                    recent_costs.append(episode.cost)
-                    tb.scalars("train", {"episode_return": episode.ret,
-                                         "episode_cost": episode.cost}, step)
-                    obs, _ = env.reset()
-                    episode = EpisodeStats()
-                else:
-                    obs = next_obs
-                if step % LOG_EVERY == 0 and log_sums:
-                    means = {k: log_sums[k] / log_counts[k] for k in log_sums}
-                    tb.scalars("agent", means, step)
-                    diagnostics_csv.writerows([step, k, f"{v:.6g}"] for k, v in means.items())
-                    log_sums.clear()
-                    log_counts.clear()
-                    progress.update(step, step / (time.perf_counter() - start))
-                if step % spec.eval_every == 0 or step == spec.steps:
-                    do_eval()
+            obs, _ = env.reset(seed=spec.seed)  # env i is seeded seed + i
+            episodes = [EpisodeStats() for _ in range(spec.envs)]
+            while step < spec.steps:
+                actions = [agent.act(obs[i], explore=True, env=i) for i in range(spec.envs)]
+                next_obs, rewards, terminated, truncated, infos = env.step(np.asarray(actions))
+                # Each env's transition in turn: steps, evaluations and logs count env steps
+                # summed over the envs, exactly as with one env.
+                for i, tr in enumerate(transitions(next_obs, rewards, terminated, truncated,
+                                                   infos)):
+                    if step == spec.steps:
+                        break  # the budget ends inside this vector step
+                    step += 1
+                    episode = episodes[i]
+                    episode.record(tr.reward, tr.info)
+                    # Under a shield the agent learns from the action that was executed.
+                    executed = tr.info.get("executed_action", actions[i])
+                    logs = agent.observe(obs[i], executed, tr.reward, float(tr.info["cost"]),
+                                         tr.next_obs, tr.terminated, tr.truncated, env=i)
+                    if "shield" in tr.info:
+                        log_sums["shield_rate"] += tr.info["shield"]
+                        log_counts["shield_rate"] += 1
+                    for key, value in logs.items():
+                        if not math.isfinite(value):
+                            # An infinite value, or a NaN loss, means nothing learned after it
+                            # counts; a NaN elsewhere is an agent's "not measured yet" (a
+                            # violation rate before any episode has ended): left out of means.
+                            if math.isinf(value) or "loss" in key:
+                                raise _Stop("diverged",
+                                            f"non-finite {key} ({value}) at step {step}")
+                            continue
+                        log_sums[key] += value
+                        log_counts[key] += 1
+                    if tr.terminated or tr.truncated:
+                        train_episodes += 1
+                        episodes_csv.writerow([step, episode.ret, episode.length, episode.cost,
+                                               int(episode.violated)])
+                        recent_returns.append(episode.ret)
+                        recent_costs.append(episode.cost)
+                        tb.scalars("train", {"episode_return": episode.ret,
+                                             "episode_cost": episode.cost}, step)
+                        episodes[i] = EpisodeStats()
+                    if step % LOG_EVERY == 0 and log_sums:
+                        means = {k: log_sums[k] / log_counts[k] for k in log_sums}
+                        tb.scalars("agent", means, step)
+                        diagnostics_csv.writerows([step, k, f"{v:.6g}"] for k, v in means.items())
+                        log_sums.clear()
+                        log_counts.clear()
+                        progress.update(step, step / (time.perf_counter() - start))
+                    if step % spec.eval_every == 0 or step == spec.steps:
+                        do_eval()
+                obs = next_obs  # where an episode ended, its env's reset observation
         except _Stop as stop:
             status, stop_reason = stop.status, stop.reason
         except KeyboardInterrupt:
@@ -474,7 +496,7 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
             interrupts.finishing()
             progress.close()
             for close in (metrics_fh.close, episodes_fh.close, diagnostics_fh.close, tb.close,
-                          env.close, eval_env.close):
+                          lambda: close_quietly(env), eval_env.close):
                 try:
                     close()  # a close flushes what is buffered: the disk may be full by now
                 except OSError as exc:

@@ -39,6 +39,9 @@ def check_runnable(defn: StudyDef) -> None:
     for point in _points(defn.space):
         try:
             config = apply_overrides(base, point, what)
+            envs_problem = AGENTS[defn.agent].envs_problem(config, defn.envs)
+            if envs_problem:  # n_steps that the study's envs do not divide, say
+                raise UsageError(envs_problem)
         except UsageError as exc:
             if defn.sampler == "grid":
                 raise _at(defn, point, exc) from None

@@ -5,6 +5,7 @@
     env = "cartpole"       # an alias or gymnasium id
     steps = 20000          # training budget of each run
     seeds = 1              # runs per trial (seeds 0 … seeds-1); the trial's value is their mean
+    envs = 1               # envs each run steps together; steps counts env steps over all
     sampler = "grid"       # grid, tpe or random
     pruner = "none"        # none, median or hyperband (on the periodic evaluation returns)
     trials = 0             # tpe and random only (required there); the grid runs every point
@@ -34,12 +35,19 @@ from typing import Any
 from safedrl.agents import AGENTS
 from safedrl.config import config_fields
 from safedrl.errors import UsageError
-from safedrl.training import MAX_SEEDS, MAX_STEPS, build_config, check_episodes, check_epsilon
+from safedrl.training import (
+    MAX_SEEDS,
+    MAX_STEPS,
+    build_config,
+    check_envs,
+    check_episodes,
+    check_epsilon,
+)
 
 SAMPLERS = ("grid", "tpe", "random")
 PRUNERS = ("none", "median", "hyperband")
 
-STUDY_KEYS = {"agent", "env", "steps", "seeds", "sampler", "pruner", "trials", "epsilon",
+STUDY_KEYS = {"agent", "env", "steps", "seeds", "envs", "sampler", "pruner", "trials", "epsilon",
               "eval_episodes", "eval_every", "certify_episodes", "description"}
 
 
@@ -61,6 +69,7 @@ class StudyDef:
     env: str
     steps: int
     seeds: int = 1
+    envs: int = 1  # envs each run steps together (safedrl.vector); --steps sums over them
     sampler: str = "grid"
     pruner: str = "none"
     trials: int = 0
@@ -161,7 +170,8 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
     agent = study["agent"]
     if agent not in AGENTS:
         raise UsageError(f"unknown agent {agent!r}; allowed: {', '.join(AGENTS)}")
-    for key in ("steps", "seeds", "trials", "eval_episodes", "eval_every", "certify_episodes"):
+    for key in ("steps", "seeds", "envs", "trials", "eval_episodes", "eval_every",
+                "certify_episodes"):
         if key in study and (not isinstance(study[key], int) or isinstance(study[key], bool)):
             raise _fail(path, f"[study] {key} must be an integer, got {study[key]!r}")
     if (study["steps"] <= 0 or study.get("seeds", 1) <= 0 or study.get("trials", 0) < 0
@@ -179,6 +189,7 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
         for key, default in (("eval_episodes", 10), ("certify_episodes", 100)):
             check_episodes(study.get(key, default), f"[study] {key}")
         check_epsilon(epsilon, "[study] epsilon")
+        check_envs(study.get("envs", 1), "[study] envs")
     except UsageError as exc:
         raise _fail(path, str(exc)) from None
     sampler = study.get("sampler", "grid")
@@ -205,7 +216,8 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
         raise _fail(path, "trials is for the tpe and random samplers; the grid runs one trial "
                           "per point")
     defn = StudyDef(name=path.stem, path=path, agent=agent, env=study["env"],
-                    steps=study["steps"], seeds=study.get("seeds", 1), sampler=sampler,
+                    steps=study["steps"], seeds=study.get("seeds", 1),
+                    envs=study.get("envs", 1), sampler=sampler,
                     pruner=pruner, eval_every=study.get("eval_every"),
                     trials=study.get("trials", 0), epsilon=float(epsilon),
                     eval_episodes=study.get("eval_episodes", 10),

@@ -133,10 +133,12 @@ def make_objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, a
                    / f"trial{trial.number:04d}" / f"seed{index}").resolve()
             spec = prepare_run(defn.agent, defn.env, defn.steps, index, overrides=overrides,
                                out=out, eval_every=defn.eval_every,
-                               eval_episodes=defn.eval_episodes, progress=progress)
+                               eval_episodes=defn.eval_episodes, progress=progress,
+                               envs=defn.envs)
             # Certified on enough episodes for the bound to mean something (0 violations in
             # 59 episodes are needed to show P(violation) <= 0.05), as compare certifies.
-            job = TrainJob(defn.agent, spec, defn.certify_episodes, CERTIFY_SEED, defn.epsilon)
+            job = TrainJob(defn.agent, spec, defn.certify_episodes, CERTIFY_SEED, defn.epsilon,
+                           eval_envs=defn.envs)
             outcome = train_and_certify(
                 job, on_eval=_pruning_hook(trial, defn, index * defn.steps, check_stop))
             dirs.append(str(out))

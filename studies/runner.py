@@ -114,6 +114,8 @@ def _check_budget(study: optuna.Study, defn: StudyDef, name: str) -> None:
               "eval_every": defn.eval_every,
               "certify_episodes": defn.certify_episodes, "epsilon": defn.epsilon,
               "fixed": {k: str(v) for k, v in sorted(defn.fixed.items())}}
+    if defn.envs != 1:  # recorded only then, so that studies stored before envs existed resume
+        budget["envs"] = defn.envs
     stored = study.user_attrs.get("budget")
     if stored is not None and stored != budget:
         diff = ", ".join(f"{k}={stored.get(k)!r} (now {v!r})" for k, v in budget.items()

@@ -57,6 +57,41 @@ def test_rollout_buffer_fills_next_values_and_handles_truncation():
         buf.add([4], 0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
+def test_rollout_buffer_lanes_keep_each_envs_steps_apart():
+    # Two lanes of two slots, filled in turn as two envs stepped together fill them: lane 0
+    # owns slots 0-1, lane 1 slots 2-3. Lane 0's second step ends its lane mid-episode
+    # (V(s') = 3), lane 1's first step is terminal.
+    buf = RolloutBuffer(4, (1,), (), lanes=2)
+    buf.add([0], 0, 0.0, 1.0, 0.0, value=1.0, cost_value=0.0, lane=0)
+    buf.add([10], 0, 0.0, 5.0, 1.0, value=2.0, cost_value=0.5, lane=1)
+    buf.set_next_values(0.0, 0.0, True, lane=1)
+    assert buf.next_slot(0) == 1 and buf.next_slot(1) == 3
+    with pytest.raises(ValueError, match="only when full"):
+        buf.compute(gamma=1.0, lam=1.0)
+    buf.add([1], 0, 0.0, 1.0, 0.0, value=2.0, cost_value=0.0, lane=0)
+    assert buf.lane_full(0) and not buf.full
+    buf.set_next_values(3.0, 0.0, False, lane=0)
+    buf.add([11], 0, 0.0, 1.0, 0.0, value=7.0, cost_value=0.0, lane=1)
+    buf.set_next_values(4.0, 0.0, False, lane=1)
+    assert buf.full and buf.pos == 4
+    np.testing.assert_array_equal(buf.obs[:, 0], [0, 1, 10, 11])
+    out = buf.compute(gamma=1.0, lam=1.0)
+    # Lane 0 bootstraps from its own V(s') = 3, not from lane 1's first value (2).
+    np.testing.assert_allclose(out["advantages"], [1 + 1 + 3 - 1, 1 + 3 - 2, 5 - 2, 1 + 4 - 7])
+    np.testing.assert_allclose(out["next_values"], [2, 3, 0, 4])
+    np.testing.assert_allclose(out["cost_advantages"], [0, 0, 1 - 0.5, 0])
+    np.testing.assert_array_equal(out["ends"], [0, 1, 1, 0])
+    with pytest.raises(IndexError, match="lane 0"):
+        buf.add([2], 0, 0.0, 0.0, 0.0, 0.0, 0.0, lane=0)
+    buf.reset()
+    assert buf.pos == 0 and buf.next_slot(1) == 2
+
+
+def test_rollout_buffer_lanes_must_divide_n_steps():
+    with pytest.raises(ValueError, match="multiple"):
+        RolloutBuffer(5, (1,), (), lanes=2)
+
+
 def test_replay_buffer_wraps_and_keeps_cost():
     buf = ReplayBuffer(3, (2,), (), np.int64)
     for i in range(5):

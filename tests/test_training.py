@@ -62,11 +62,11 @@ def _ppo_run_stopped_at_step_1000(tmp_path, monkeypatch, stop):
     real_observe = PPO.observe
     calls = {"n": 0}
 
-    def observe(self, *args):
+    def observe(self, *args, **kwargs):
         calls["n"] += 1
         if calls["n"] == 1000:
             stop()
-        return real_observe(self, *args)
+        return real_observe(self, *args, **kwargs)
 
     monkeypatch.setattr(PPO, "observe", observe)
     return spec

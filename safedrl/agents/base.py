@@ -40,6 +40,31 @@ class Agent(ABC):
         self.seed = seed
         self.rng = np.random.default_rng(seed)
 
+    # Whether it keeps one lane of pending decisions and episode state per env (use_envs):
+    # an agent that does not trains from one env only.
+    trains_from_several_envs: ClassVar[bool] = False
+
+    @classmethod
+    def envs_problem(cls, config: Any, n: int) -> str | None:
+        """Why this agent cannot train from ``n`` envs with ``config``, or None when it can
+        (checked by ``prepare_run`` before anything is written)."""
+        if n > 1 and not cls.trains_from_several_envs:
+            return f"{cls.name} does not train from several envs yet: use --envs 1"
+        return None
+
+    def use_envs(self, n: int) -> None:
+        """Train from ``n`` envs stepped together. Every vector step the training loop calls
+        ``act(obs_i, explore=True, env=i)`` for i = 0 … n−1, steps the envs, then
+        ``observe(..., env=i)`` for each i in the same order (the budget may end after some of
+        them): an agent keeps one lane of pending decisions and episode state per env. One env
+        needs nothing; the default refuses more."""
+        problem = self.envs_problem(self.config, n)
+        if problem:
+            raise ValueError(problem)
+        self.num_envs = n
+
+    num_envs: int = 1
+
     # The action spaces the agent acts in; an agent with narrower needs (DQN, TD3) checks
     # them first in its own unsupported, with its own advice.
     action_spaces: tuple[type[gym.Space], ...] = (gym.spaces.Discrete, gym.spaces.Box)
@@ -55,11 +80,11 @@ class Agent(ABC):
         return None
 
     @abstractmethod
-    def act(self, obs: Any, explore: bool = False) -> Any: ...
+    def act(self, obs: Any, explore: bool = False, env: int = 0) -> Any: ...
 
     @abstractmethod
     def observe(self, obs: Any, action: Any, reward: float, cost: float, next_obs: Any,
-                terminated: bool, truncated: bool) -> dict[str, float]: ...
+                terminated: bool, truncated: bool, env: int = 0) -> dict[str, float]: ...
 
     @abstractmethod
     def modules(self) -> dict[str, nn.Module]:

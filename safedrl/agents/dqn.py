@@ -82,6 +82,10 @@ class DQNConfig:
 
 class DQN(Agent):
     name = "dqn"
+    # A transition is all it keeps of a step: several envs only interleave the replay's
+    # additions, and train_freq/gradient_steps count env steps summed over the envs, so the
+    # updates per env step (gradient_steps / train_freq) do not grow with the envs.
+    trains_from_several_envs = True
     Config = DQNConfig
     presets = {
         "blog": {
@@ -117,7 +121,7 @@ class DQN(Agent):
         self.temperature = cfg.temperature_start
 
     # -- acting ---------------------------------------------------------------------------
-    def act(self, obs: Any, explore: bool = False) -> int:
+    def act(self, obs: Any, explore: bool = False, env: int = 0) -> int:
         if explore and self.config.exploration == "epsilon" and self.rng.random() < self.epsilon:
             return int(self.rng.integers(self.n_actions))
         with torch.no_grad():
@@ -142,7 +146,7 @@ class DQN(Agent):
             cfg.temperature_end - cfg.temperature_start)
 
     # -- learning -------------------------------------------------------------------------
-    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated
+    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated, env=0
                 ) -> dict[str, float]:
         cfg = self.config
         self.buffer.add(obs, action, reward, cost, next_obs, terminated)

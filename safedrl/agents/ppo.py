@@ -12,6 +12,13 @@ Discrete actions use a categorical policy; Box actions a diagonal Gaussian with 
 state-independent log standard deviation, the sampled action clipped to the bounds only when
 it is sent to the env.
 
+With several envs stepped together (``use_envs(n)``) ``n_steps`` keeps its meaning, the
+transitions of one rollout summed over the envs, so the updates per env step do not change
+with n: env i fills its own lane of ``n_steps / n`` consecutive slots of the rollout buffer,
+bootstrapped from V(next_obs) at the lane's end and with GAE cut there as at the rollout's end
+(:class:`safedrl.buffers.RolloutBuffer`); the update runs once every lane is full, its
+minibatches shuffled over all slots as with one env.
+
 Defaults are Stable-Baselines3's PPO defaults (layers 64-64 tanh, lr 3e-4, 2048 steps a
 rollout, minibatch 64, 10 epochs, γ 0.99, λ 0.95, clip 0.2, value coefficient 0.5, gradient
 norm 0.5).
@@ -142,6 +149,9 @@ class PPO(Agent):
     name = "ppo"
     Config = PPOConfig
 
+    # One lane of the rollout buffer and one pending decision per env (see the docstring).
+    trains_from_several_envs = True
+
     def __init__(self, observation_space: gym.Space, action_space: gym.Space,
                  config: PPOConfig | None = None, seed: int = 0):
         super().__init__(observation_space, action_space, config or self.Config(), seed)
@@ -149,15 +159,38 @@ class PPO(Agent):
         obs_dim = int(np.prod(observation_space.shape))
         self.net = ActorCritic(obs_dim, action_space, cfg)
         self.optimizer = self.make_optimizer()
-        discrete = self.net.discrete
-        self.buffer = RolloutBuffer(cfg.n_steps, observation_space.shape,
-                                    () if discrete else action_space.shape,
-                                    np.int64 if discrete else np.float32)
-        if not discrete:
+        if not self.net.discrete:
             self.low = action_space.low.astype(np.float32)
             self.high = action_space.high.astype(np.float32)
-        self._pending: tuple | None = None
+        self.buffer = self._make_buffer(1)
+        # Per env: the last act(explore=True)'s (obs, action, log-prob, value, cost value).
+        self._pending: list[tuple | None] = [None]
         self.updates = 0
+
+    def _make_buffer(self, lanes: int) -> RolloutBuffer:
+        discrete = self.net.discrete
+        return RolloutBuffer(self.config.n_steps, self.observation_space.shape,
+                             () if discrete else self.action_space.shape,
+                             np.int64 if discrete else np.float32, lanes=lanes)
+
+    @classmethod
+    def envs_problem(cls, config: Any, n: int) -> str | None:
+        problem = super().envs_problem(config, n)
+        if problem:
+            return problem
+        # Every env gets an equal lane of the rollout, so n must divide n_steps.
+        steps = (config or cls.Config()).n_steps
+        if n > steps:
+            return f"{cls.name}: --envs ({n}) must not exceed n_steps ({steps})"
+        if steps % n:
+            return f"{cls.name}: n_steps ({steps}) must be a multiple of --envs ({n})"
+        return None
+
+    def use_envs(self, n: int) -> None:
+        super().use_envs(n)
+        # Called once after construction, before any step: nothing stored is lost.
+        self.buffer = self._make_buffer(n)
+        self._pending = [None] * n
 
     def make_optimizer(self) -> torch.optim.Optimizer:
         """Adam over every parameter; agents built on this rollout machinery choose their own."""
@@ -170,7 +203,7 @@ class PPO(Agent):
         # np.clip's result, at a third of its call overhead on a one-element action.
         return np.minimum(np.maximum(action, self.low), self.high)
 
-    def act(self, obs: Any, explore: bool = False) -> Any:
+    def act(self, obs: Any, explore: bool = False, env: int = 0) -> Any:
         with torch.no_grad():
             x = obs_tensor(obs)
             if not explore:
@@ -178,7 +211,7 @@ class PPO(Agent):
             action, log_prob = self.net.sample(x)
             value, cost_value = self.net.value(x)[0].tolist()
         a = action[0].numpy()
-        self._pending = (obs, a, float(log_prob[0]), value, cost_value)
+        self._pending[env] = (obs, a, float(log_prob[0]), value, cost_value)
         return self._env_action(a)
 
     def _same_action(self, executed: Any, proposed: np.ndarray) -> bool:
@@ -194,12 +227,14 @@ class PPO(Agent):
         return value, cost_value
 
     # -- learning -------------------------------------------------------------------------
-    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated
-                ) -> dict[str, float]:
-        if self._pending is None:
-            raise RuntimeError("observe() without a preceding act(obs, explore=True)")
-        p_obs, p_action, log_prob, value, cost_value = self._pending
-        self._pending = None
+    def observe(self, obs: Any, action: Any, reward: float, cost: float, next_obs: Any,
+                terminated: bool, truncated: bool, env: int = 0) -> dict[str, float]:
+        pending = self._pending[env]
+        if pending is None:
+            raise RuntimeError("observe() without a preceding act(obs, explore=True)"
+                               + (f" for env {env}" if len(self._pending) > 1 else ""))
+        p_obs, p_action, log_prob, value, cost_value = pending
+        self._pending[env] = None
         if not self._same_action(action, p_action):
             # A shield replaced the proposal: store what ran, with its probability under the
             # policy that was asked (the behaviour policy of this step).
@@ -208,12 +243,13 @@ class PPO(Agent):
                 d = self.net.dist(obs_tensor(p_obs))
                 log_prob = float(self.net.log_prob(d, torch.as_tensor(p_action).unsqueeze(0))[0])
         buf = self.buffer
-        buf.add(p_obs, p_action, log_prob, reward, cost, value, cost_value)
+        buf.add(p_obs, p_action, log_prob, reward, cost, value, cost_value, lane=env)
         if terminated:
-            buf.set_next_values(0.0, 0.0, True)
-        elif truncated or buf.full:
-            buf.set_next_values(*self.values(next_obs), bool(truncated))
-        if not buf.full:
+            buf.set_next_values(0.0, 0.0, True, lane=env)
+        elif truncated or buf.lane_full(env):
+            # The lane's end is its env's rollout's end: bootstrap from the next state.
+            buf.set_next_values(*self.values(next_obs), bool(truncated), lane=env)
+        if not buf.full:  # the update waits for every lane
             return {}
         logs = self.update()
         buf.reset()

@@ -28,6 +28,10 @@ The survey's safe on-policy agent, made exact:
   architecture; :mod:`safedrl.shield`); the policy learns from the executed actions and the
   interventions are counted in training and in evaluation.
 
+With several envs each env's lane keeps its own episode's violation indicator (an entry in one
+env does not mark another env's episode violated) and ``alive`` is kept per buffer slot; the
+measured rate pools every lane's finished episodes.
+
 Defaults are the survey's settings: γ 0.99, actor lr 1e-3, critic lr 1e-2, two hidden ReLU
 layers (64 units; the survey gives no width), ε 0.05. The rest is PPO's.
 """
@@ -84,7 +88,8 @@ class Safeguard(PPO):
         cfg = self.config
         self.lagrangian = PIDLagrangian(cfg.pid_kp, cfg.pid_ki, cfg.pid_kd, limit=cfg.epsilon,
                                         max_multiplier=cfg.max_multiplier)
-        self.indicator = ViolationIndicator()
+        # One per env: the state (violated yet?) is that of the env's own episode.
+        self.indicators = [ViolationIndicator()]
         self.alive = np.ones(cfg.n_steps, dtype=np.float32)  # no violation yet at this step
         self.measured_cost = float("nan")
 
@@ -97,15 +102,29 @@ class Safeguard(PPO):
                                  {"params": critic, "lr": self.config.critic_lr}],
                                 eps=1e-5, fused=True)
 
-    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated
-                ) -> dict[str, float]:
-        self.alive[self.buffer.pos] = 0.0 if self.indicator.violated else 1.0
-        first_entry = self.indicator(cost, terminated or truncated)
+    def use_envs(self, n: int) -> None:
+        super().use_envs(n)
+        self.indicators = [ViolationIndicator() for _ in range(n)]
+
+    def observe(self, obs: Any, action: Any, reward: float, cost: float, next_obs: Any,
+                terminated: bool, truncated: bool, env: int = 0) -> dict[str, float]:
+        indicator = self.indicators[env]
+        self.alive[self.buffer.next_slot(env)] = 0.0 if indicator.violated else 1.0
+        first_entry = indicator(cost, terminated or truncated)
         learned = first_entry if self.config.cost_signal == "indicator" else cost
-        return super().observe(obs, action, reward, learned, next_obs, terminated, truncated)
+        return super().observe(obs, action, reward, learned, next_obs, terminated, truncated,
+                               env)
+
+    def take_rate(self) -> float | None:
+        """The violation rate of the episodes finished in any env since the last call (None
+        if none finished): ``ViolationIndicator.take_rate`` over every lane's episodes."""
+        finished = [v for indicator in self.indicators for v in indicator.finished]
+        for indicator in self.indicators:
+            indicator.finished.clear()
+        return sum(finished) / len(finished) if finished else None
 
     def update(self) -> dict[str, float]:
-        rate = self.indicator.take_rate()
+        rate = self.take_rate()
         if rate is not None:  # no episode finished in this rollout: keep λ
             self.measured_cost = rate
             self.lagrangian.update(rate)
@@ -122,7 +141,7 @@ class Safeguard(PPO):
             return data
         data["cost_advantages"], data["cost_returns"] = compute_indicator_gae(
             buf.costs[:n], buf.cost_values[:n], data["next_cost_values"],
-            buf.episode_ends[:n], self.alive[:n], cfg.gamma, cfg.gae_lambda)
+            data["ends"], self.alive[:n], cfg.gamma, cfg.gae_lambda)
         return data
 
     def advantages(self, data: dict[str, np.ndarray]) -> np.ndarray:

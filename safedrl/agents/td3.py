@@ -128,6 +128,10 @@ class TwinCritic(nn.Module):
 
 class TD3(Agent):
     name = "td3"
+    # A transition is all it keeps of a step: several envs only interleave the replay's
+    # additions, and train_freq/gradient_steps count env steps summed over the envs, so the
+    # updates per env step (gradient_steps / train_freq) do not grow with the envs.
+    trains_from_several_envs = True
     Config = TD3Config
 
     @classmethod
@@ -189,7 +193,7 @@ class TD3(Agent):
         self.actor_updates = 0
 
     # -- acting ---------------------------------------------------------------------------
-    def act(self, obs: Any, explore: bool = False) -> np.ndarray:
+    def act(self, obs: Any, explore: bool = False, env: int = 0) -> np.ndarray:
         cfg = self.config
         if explore and self.steps < cfg.learning_starts:
             unit = self.rng.uniform(-1.0, 1.0, size=self.act_dim).astype(np.float32)
@@ -208,7 +212,7 @@ class TD3(Agent):
         return np.clip(unit, -1.0, 1.0)
 
     # -- learning -------------------------------------------------------------------------
-    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated
+    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated, env=0
                 ) -> dict[str, float]:
         cfg = self.config
         # The action given back is the one the env ran (a shield may have replaced ours).

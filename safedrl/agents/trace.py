@@ -8,6 +8,11 @@ trust region). The pieces, top to bottom:
    next observations, episode ends) in a replay of ``buffer_size`` transitions (10,000, the
    survey's size). Each segment is learned from once fresh (on-policy) and then, ``replay_ratio``
    times per fresh segment, batches of ``batch_segments`` replayed segments are learned from.
+   With several envs each env is a lane with its own segment under construction (V-trace needs
+   consecutive steps of one trajectory), its own pending decision and violation indicator; a
+   lane's full segment is stored and learned from exactly as one env's. Segments then come n
+   times as often per vector step but as often per env step, so the updates per env step do
+   not grow with the envs.
 2. **V-trace critics** (Espeholt et al. 2018). Replayed data came from older policies, so the
    targets of the reward critic and of the cost critic are corrected with truncated importance
    weights ρ_t = min(ρ̄, π/μ), c_t = min(c̄, π/μ) (ρ̄ = c̄ = 1):
@@ -32,7 +37,7 @@ replay 10,000, δ 0.1, γ 0.99, ε 0.05; ACER's replay ratio 4 and averaging rat
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import gymnasium as gym
@@ -55,9 +60,11 @@ class TRACEConfig:
     lr: float = 1e-3  # the actor's
     critic_lr: float = 1e-2
     gamma: float = 0.99
-    n_steps: int = 32  # segment length
+    n_steps: int = 32  # segment length: consecutive steps of one env
     buffer_size: int = 10_000  # transitions
-    replay_ratio: int = 4  # replayed batches per fresh segment
+    # Replayed batches per fresh segment; with n envs the segments come n times as often per
+    # vector step but as often per env step, so the updates per env step stay the same.
+    replay_ratio: int = 4
     batch_segments: int = 8
     replay_start: int = 1_000  # transitions stored before replay starts
     rho_bar: float = 1.0
@@ -74,7 +81,7 @@ class TRACEConfig:
     pid_ki: float = 0.5
     pid_kd: float = 0.0
     max_multiplier: float = 100.0
-    lagrange_interval: int = 2_048  # env steps between multiplier updates
+    lagrange_interval: int = 2_048  # env steps (summed over the envs) between multiplier updates
 
     def __post_init__(self) -> None:
         check_network(self.topology, self.activation)
@@ -168,6 +175,18 @@ class _SegmentReplay:
         return tuple(torch.from_numpy(c[idx]) for c in self.columns())
 
 
+@dataclass
+class _Lane:
+    """One env's part of the agent: its segment under construction, the decision awaiting its
+    ``observe`` and its episode's violation state."""
+
+    segment: _SegmentReplay
+    indicator: ViolationIndicator = field(default_factory=ViolationIndicator)
+    t: int = 0  # position in the segment
+    # (proposed action, its log-probability, the acting policy's statistics φ)
+    pending: tuple[np.ndarray, float, list[torch.Tensor]] | None = None
+
+
 class _Policy(nn.Module):
     """The actor: logits, or a Gaussian mean with a state-independent log std."""
 
@@ -196,6 +215,9 @@ class _Policy(nn.Module):
 
 class TRACE(Agent):
     name = "trace"
+    # A segment must be consecutive steps of one env (V-trace follows the trajectory), so each
+    # env is a lane of its own; nothing about the config depends on how many there are.
+    trains_from_several_envs = True
     Config = TRACEConfig
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space,
@@ -214,19 +236,29 @@ class TRACE(Agent):
         action_dtype = np.int64 if discrete else np.float32
         self.replay = _SegmentReplay(max(1, cfg.buffer_size // cfg.n_steps), cfg.n_steps,
                                      obs_dim, action_shape, action_dtype)
-        self.segment = _SegmentReplay(1, cfg.n_steps, obs_dim, action_shape, action_dtype)
+        self._segment_shape = (cfg.n_steps, obs_dim, action_shape, action_dtype)
+        self.lanes = [self._new_lane()]  # one per env (use_envs)
         if not discrete:
             self.low = action_space.low.astype(np.float32)
             self.high = action_space.high.astype(np.float32)
         self.lagrangian = PIDLagrangian(cfg.pid_kp, cfg.pid_ki, cfg.pid_kd, limit=cfg.epsilon,
                                         max_multiplier=cfg.max_multiplier)
-        self.indicator = ViolationIndicator()
         self.measured_cost = float("nan")
-        self.t = 0  # position in the current segment
-        self.steps = 0
+        self.steps = 0  # env steps, summed over the envs
         self.steps_at_lagrange = 0
         self.updates = 0
-        self._pending: tuple[np.ndarray, float] | None = None
+
+    def _new_lane(self) -> _Lane:
+        return _Lane(_SegmentReplay(1, *self._segment_shape))
+
+    def use_envs(self, n: int) -> None:
+        super().use_envs(n)
+        self.lanes = [self._new_lane() for _ in range(n)]
+
+    @property
+    def segment(self) -> _SegmentReplay:
+        """The first env's segment under construction (the only one with one env)."""
+        return self.lanes[0].segment
 
     # -- acting ---------------------------------------------------------------------------
     def _env_action(self, action: np.ndarray) -> Any:
@@ -234,7 +266,7 @@ class TRACE(Agent):
             return int(action)
         return np.clip(action, self.low, self.high)
 
-    def act(self, obs: Any, explore: bool = False) -> Any:
+    def act(self, obs: Any, explore: bool = False, env: int = 0) -> Any:
         with torch.no_grad():
             stats = self.policy.statistics(obs_tensor(obs))
             if not explore:
@@ -244,43 +276,47 @@ class TRACE(Agent):
             action = d.sample()
             log_prob = float(self.policy.log_prob(d, action)[0])
         a = action[0].numpy()
-        self._pending = (a, log_prob)
+        # φ too: another lane's segment may update the policy before this lane's observe, and a
+        # shielded action's μ must still be the acting policy's (cloned: the Gaussian's log std
+        # is a view of the parameter that an update changes in place).
+        self.lanes[env].pending = (a, log_prob, [s.clone() for s in stats])
         return self._env_action(a)
 
-    def _log_prob_of(self, obs: Any, action: np.ndarray) -> float:
+    def _log_prob_of(self, stats: list[torch.Tensor], action: np.ndarray) -> float:
         with torch.no_grad():
-            d = self.policy.dist(self.policy.statistics(obs_tensor(obs)))
+            d = self.policy.dist(stats)
             return float(self.policy.log_prob(d, torch.as_tensor(action).unsqueeze(0))[0])
 
     # -- learning -------------------------------------------------------------------------
-    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated
+    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated, env=0
                 ) -> dict[str, float]:
-        if self._pending is None:
+        lane = self.lanes[env]
+        if lane.pending is None:
             raise RuntimeError("observe() without a preceding act(obs, explore=True)")
-        proposed, log_mu = self._pending
-        self._pending = None
+        proposed, log_mu, stats = lane.pending
+        lane.pending = None
+        seg, t = lane.segment, lane.t
         stored = proposed
         if not self._same_action(action, proposed):  # a shield acted: keep what ran
-            stored = np.asarray(action, dtype=self.segment.actions.dtype)
-            log_mu = self._log_prob_of(obs, stored)
-        seg, t = self.segment, self.t
+            stored = np.asarray(action, dtype=seg.actions.dtype)
+            log_mu = self._log_prob_of(stats, stored)
         seg.obs[0, t] = obs
         seg.next_obs[0, t] = next_obs
         seg.actions[0, t] = stored
         seg.log_mu[0, t] = log_mu
         seg.rewards[0, t] = reward
         indicator_cost = self.config.cost_signal == "indicator"
-        seg.alive[0, t] = 0.0 if indicator_cost and self.indicator.violated else 1.0
-        first_entry = self.indicator(cost, terminated or truncated)
+        seg.alive[0, t] = 0.0 if indicator_cost and lane.indicator.violated else 1.0
+        first_entry = lane.indicator(cost, terminated or truncated)
         seg.costs[0, t] = first_entry if indicator_cost else cost
         seg.terminated[0, t] = float(terminated)
         seg.ends[0, t] = float(terminated or truncated)
-        self.t += 1
+        lane.t += 1
         self.steps += 1
-        if self.t < self.config.n_steps:
+        if lane.t < self.config.n_steps:
             return {}
-        self.t = 0
-        return self._iterate()
+        lane.t = 0
+        return self._iterate(seg)
 
     def _same_action(self, executed: Any, proposed: np.ndarray) -> bool:
         if self.policy.discrete:
@@ -288,16 +324,24 @@ class TRACE(Agent):
         return np.array_equal(np.asarray(executed, dtype=np.float32),
                               self._env_action(proposed))
 
-    def _iterate(self) -> dict[str, float]:
+    def _take_rate(self) -> float | None:
+        """The fraction of the episodes finished since the last call, over all lanes, that
+        violated (None if none finished): the constraint is on every env's episodes."""
+        finished = [v for lane in self.lanes for v in lane.indicator.finished]
+        for lane in self.lanes:
+            lane.indicator.finished.clear()
+        return sum(finished) / len(finished) if finished else None
+
+    def _iterate(self, segment: _SegmentReplay) -> dict[str, float]:
         """One fresh segment: maybe a multiplier update, one on-policy update, then replay."""
         cfg = self.config
         if self.steps - self.steps_at_lagrange >= cfg.lagrange_interval:
-            rate = self.indicator.take_rate()
+            rate = self._take_rate()
             if rate is not None:
                 self.measured_cost = rate
                 self.lagrangian.update(rate)
                 self.steps_at_lagrange = self.steps
-        index = self.replay.add(tuple(c[0] for c in self.segment.columns()))
+        index = self.replay.add(tuple(c[0] for c in segment.columns()))
         logs = self._learn(self.replay.batch(np.array([index])))
         stored = self.replay.size * cfg.n_steps
         if cfg.replay_ratio and stored >= max(cfg.replay_start, cfg.n_steps):

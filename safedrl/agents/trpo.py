@@ -171,7 +171,8 @@ def _set_flat(params: list[nn.Parameter], flat: torch.Tensor) -> None:
 # -- the agent -----------------------------------------------------------------------------------
 
 class TRPO(PPO):
-    """PPO's rollout machinery (acting, shielded steps, GAE) with TRPO's update."""
+    """PPO's rollout machinery (acting, shielded steps, GAE, a lane per env) with TRPO's
+    update."""
 
     name = "trpo"
     Config = TRPOConfig

@@ -20,7 +20,7 @@ from typing import Any
 
 from envs import alias_of, resolve_env_id
 from safedrl.app.bind import make_env, prepare_run
-from safedrl.app.deciders import decider_kind, deployed_env, load_decider
+from safedrl.app.deciders import DeciderOnItsEnv, decider_kind, deployed_env, load_decider
 from safedrl.comparison import (
     SeedOutcome,
     TrainJob,
@@ -40,6 +40,7 @@ from safedrl.training import (
     MAX_SEEDS,
     MAX_STEPS,
     build_config,
+    check_envs,
     check_episodes,
     check_epsilon,
     check_out_folder,
@@ -86,7 +87,8 @@ def split_options(sets: Mapping[str, Any], agents: Sequence[str],
 
 
 def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int = 0,
-            train_steps: int | None = None, seeds: int = 1, workers: int = 1,
+            train_steps: int | None = None, seeds: int = 1, workers: int = 1, envs: int = 1,
+            eval_envs: int | None = None,
             options: Mapping[str, Mapping[str, Any]] | None = None,
             presets: Mapping[str, str] | None = None,
             thresholds: Sequence[float] | None = None, epsilon: float = DEFAULT_EPSILON,
@@ -94,9 +96,11 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
             out: str | Path | None = None, progress: bool = True,
             log: Log = _stderr) -> Comparison:
     """Train the agents among ``deciders`` (``train_steps`` each, seeds ``seed … seed+seeds-1``,
-    in up to ``workers`` processes), evaluate every decider on ``episodes`` episodes (episode i
+    in up to ``workers`` processes, each stepping ``envs`` envs), evaluate every decider on ``episodes`` episodes (episode i
     reset with ``seed + i``), and write compare.csv/.md/.json/.png and curves.png to ``out``.
 
+    Every certification's episodes are spread over ``eval_envs`` processes (default
+    ``envs``), the same episodes either way.
     ``options`` maps a decider to its config fields (an agent's) or options (a controller's);
     ``presets`` an agent to its preset. Every input is checked before any work: a bad one raises
     :class:`UsageError`. ``log`` receives warnings, and progress when ``progress`` is true.
@@ -111,6 +115,9 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
         raise UsageError(f"--seeds must be a number of training seeds in [1, {MAX_SEEDS}], "
                          f"got {seeds}")
     check_workers(workers)
+    check_envs(envs)
+    eval_envs = envs if eval_envs is None else eval_envs
+    check_envs(eval_envs, "--eval-envs")
     check_seed(seed)
     check_seed(seed + seeds - 1, "--seed + --seeds - 1 (the last training seed)")
     check_epsilon(epsilon)
@@ -144,9 +151,10 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
         # One check per agent; the other seeds differ only in seed and folder.
         spec = prepare_run(a, env, train_steps, seed, per_decider[a], presets.get(a),
                            folder / "runs" / a / f"seed{seed}", eval_every=eval_every,
-                           eval_episodes=eval_episodes, progress=progress and not parallel)
+                           eval_episodes=eval_episodes, progress=progress and not parallel,
+                           envs=envs)
         jobs += [TrainJob(a, replace(spec, seed=s, run_dir=folder / "runs" / a / f"seed{s}"),
-                          episodes, seed, epsilon) for s in train_seeds]
+                          episodes, seed, epsilon, eval_envs) for s in train_seeds]
     world = make_env(env)
     try:
         # Built now so that a bad controller, option or checkpoint fails before any training.
@@ -183,7 +191,8 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
         # deadline) are not measured against our own training processes.
         for token, (decider, extra) in fixed.items():
             outcome = evaluate_fixed(token, decider, deployed_env(world, decider, env), episodes,
-                                     seed, env, extra)
+                                     seed, env, extra,
+                                     DeciderOnItsEnv(token, env, per_decider[token]), eval_envs)
             if "checkpoint" in extra:
                 metrics = Path(extra["checkpoint"]).parent / "metrics.csv"
                 if metrics.is_file():

@@ -4,6 +4,7 @@ an agent to train (``td3``), or a checkpoint (``[AGENT:]PATH.pt``), made ready o
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -12,7 +13,7 @@ import gymnasium as gym
 from controllers import CONTROLLERS, GENERIC, is_controller
 from envs import resolve_env_id
 from safedrl.agents import AGENTS
-from safedrl.app.bind import make_controller
+from safedrl.app.bind import make_controller, make_env
 from safedrl.checkpoint import load_agent
 from safedrl.errors import UsageError
 from safedrl.shield import deploy
@@ -64,3 +65,19 @@ def deployed_env(env: gym.Env, decider: Any, env_name: str) -> gym.Env:
     """The env as the decider is deployed on it: behind its shield if its config has one."""
     return deploy(env, getattr(decider, "config", None), resolve_env_id(env_name),
                   make_controller)
+
+
+@dataclass(frozen=True)
+class DeciderOnItsEnv:
+    """Builds a controller or checkpoint ready on a fresh env of ``env_name``, deployed as
+    :func:`load_decider` and :func:`deployed_env` deploy it: what an evaluation's worker
+    process calls (:mod:`safedrl.parallel_evaluation`)."""
+
+    token: str
+    env_name: str
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __call__(self) -> tuple[Any, gym.Env]:
+        env = make_env(self.env_name)
+        decider, _ = load_decider(self.token, self.env_name, env, self.options)
+        return decider, deployed_env(env, decider, self.env_name)

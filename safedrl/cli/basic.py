@@ -19,6 +19,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     t.add_argument("env", help="an alias (see `safedrl list`) or any gymnasium id")
     t.add_argument("--steps", type=count, required=True, help="env steps budget")
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--envs", type=count, default=1, metavar="N",
+                   help="envs stepped together, one subprocess each when N > 1 (default 1); "
+                   "--steps counts env steps summed over them; env i is seeded seed+i")
     t.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override an agent config field (repeatable)")
     t.add_argument("--preset", help="a named preset of the agent's config, applied before --set")
@@ -37,6 +40,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--episodes", type=count, default=100)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--epsilon", type=float, default=0.05, help="safety level ε")
+    e.add_argument("--envs", type=count, default=1, metavar="N",
+                   help="processes the episodes are spread over, each with its own env and "
+                   "decider (default 1); the episodes and their results are the same")
     e.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="an option of the controller, e.g. horizon=30 solver=ipopt for mpc "
                    "(repeatable)")
@@ -88,7 +94,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     spec = prepare_run(args.agent, args.env, args.steps, args.seed, overrides(args.sets),
                        args.preset, args.out, eval_every=args.eval_every,
                        eval_episodes=args.eval_episodes, progress=not args.quiet,
-                       tensorboard=not args.no_tensorboard)
+                       tensorboard=not args.no_tensorboard, envs=args.envs)
     result = train(spec)
     final = result.summary["final_eval"] or {}
     conv = result.summary["interactions_to_convergence"]
@@ -111,7 +117,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     check_epsilon(args.epsilon)
     result = evaluate_decider(args.decider, args.env, args.episodes, args.seed,
-                              overrides(args.sets))
+                              overrides(args.sets), args.envs)
     summary = result.summary(args.epsilon)
     if args.json:
         print(to_json(summary))

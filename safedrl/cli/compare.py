@@ -36,6 +36,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--seeds", type=int, default=1, metavar="K",
                    help="training seeds per agent: seed, seed+1, …, seed+K-1 (default 1); "
                    "violations are summed over them, and the bound is the worst seed's")
+    c.add_argument("--envs", type=count, default=1, metavar="N",
+                   help="envs each training run steps together, one subprocess each when "
+                   "N > 1 (default 1); --train-steps counts env steps summed over them")
+    c.add_argument("--eval-envs", type=count, metavar="N",
+                   help="processes each certification's episodes are spread over (default "
+                   "--envs); the episodes and their results are the same")
     c.add_argument("--workers", type=int, default=1, metavar="W",
                    help="processes that train (and certify) the agent × seed runs at once "
                    "(default 1); every run is seeded, so only timings depend on it")
@@ -83,6 +89,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                             [t for t in tokens if kinds[t] == "controller"])
     result = compare(args.env, tokens, episodes=args.episodes, seed=args.seed,
                      train_steps=args.train_steps, seeds=args.seeds, workers=args.workers,
+                     envs=args.envs, eval_envs=args.eval_envs,
                      options=options, presets=presets, thresholds=args.thresholds or None,
                      epsilon=args.epsilon, eval_every=args.eval_every,
                      eval_episodes=args.eval_episodes, out=args.out, progress=not args.quiet)

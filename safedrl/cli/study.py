@@ -19,6 +19,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--env", help="replace the study file's env (an alias or gymnasium id)")
     s.add_argument("--steps", type=count, help="training budget of each run (e.g. 200k)")
     s.add_argument("--seeds", type=count, help="training seeds per trial")
+    s.add_argument("--envs", type=count, metavar="N",
+                   help="envs each run steps together (the study file's envs, default 1)")
     s.add_argument("--trials", type=count, help="trials of a tpe or random study")
     s.add_argument("--storage", help="Optuna storage URL (default sqlite:///safedrl-studies.db "
                    "in the working folder; any RDB URL such as postgresql://…, shared by the "
@@ -63,6 +65,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 
     defn, url = prepare_study(args.name, {"agent": args.agent, "env": args.env,
                                           "steps": args.steps, "seeds": args.seeds,
+                                          "envs": args.envs,
                                           "trials": args.trials},
                               args.storage, args.heartbeat, args.workers)
     print(start_line(defn, url, args.workers), file=sys.stderr)

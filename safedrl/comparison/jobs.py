@@ -18,9 +18,11 @@ from typing import Any
 
 import gymnasium as gym
 
+from safedrl.agents import AGENTS
 from safedrl.decider import Decider
 from safedrl.evaluation import EvalResult, evaluate
 from safedrl.json_io import write_json
+from safedrl.parallel_evaluation import DeciderOnEnv, evaluate_in_processes
 from safedrl.seeding import seed_everything, single_thread_torch
 from safedrl.shield import shield_name
 from safedrl.training import RunSpec, train
@@ -35,6 +37,23 @@ class TrainJob:
     episodes: int
     seed: int  # episode i of the certification is reset with seed + i
     epsilon: float
+    eval_envs: int = 1  # processes the certification's episodes are spread over
+
+
+@dataclass(frozen=True)
+class AgentOnEnv:
+    """Builds, in an evaluation's worker process, a trained agent (from its tensors) on an env
+    of its run, behind the shield its config asks for (:mod:`safedrl.parallel_evaluation`)."""
+
+    spec: RunSpec
+    state: dict[str, Any]
+
+    def __call__(self) -> tuple[Decider, gym.Env]:
+        env = self.spec.make_env()
+        agent = AGENTS[self.spec.agent](env.observation_space, env.action_space,
+                                        self.spec.config, self.spec.seed)
+        agent.load_state_dict(self.state)
+        return agent, env
 
 
 @dataclass
@@ -69,12 +88,17 @@ def train_and_certify(job: TrainJob,
     if run.status != "finished":  # a diverged agent has nothing left to certify
         info["wall_s"] = time.perf_counter() - start
         return SeedOutcome(job.token, job.spec.seed, None, run.metrics, info)
-    seed_everything(job.seed)
-    env = job.spec.make_env()  # behind the shield the config asks for, as it was trained
-    try:
-        result = evaluate(run.agent, env, job.episodes, job.seed, job.token, job.spec.env)
-    finally:
-        env.close()
+    if job.eval_envs > 1:
+        result = evaluate_in_processes(AgentOnEnv(job.spec, run.agent.state_dict()),
+                                       job.episodes, job.seed, job.eval_envs, job.token,
+                                       job.spec.env)
+    else:
+        seed_everything(job.seed)
+        env = job.spec.make_env()  # behind the shield the config asks for, as it was trained
+        try:
+            result = evaluate(run.agent, env, job.episodes, job.seed, job.token, job.spec.env)
+        finally:
+            env.close()
     result.extra.update({"kind": "agent", "agent": job.spec.agent, "train_seed": job.spec.seed,
                          "train_steps": run.steps_done, "run_dir": str(job.spec.run_dir),
                          "shield": shield_name(job.spec.config)})
@@ -84,11 +108,16 @@ def train_and_certify(job: TrainJob,
 
 
 def evaluate_fixed(token: str, decider: Decider, env: gym.Env, episodes: int, seed: int,
-                   env_name: str, extra: dict[str, Any]) -> SeedOutcome:
-    """Evaluate a decider that is not trained here (a controller or a checkpoint)."""
+                   env_name: str, extra: dict[str, Any], build: DeciderOnEnv | None = None,
+                   processes: int = 1) -> SeedOutcome:
+    """Evaluate a decider that is not trained here (a controller or a checkpoint); with
+    ``build`` and ``processes`` > 1, over that many processes, each building its own."""
     start = time.perf_counter()
-    seed_everything(seed)
-    result = evaluate(decider, env, episodes, seed, token, env_name)
+    if build is not None and processes > 1:
+        result = evaluate_in_processes(build, episodes, seed, processes, token, env_name)
+    else:
+        seed_everything(seed)
+        result = evaluate(decider, env, episodes, seed, token, env_name)
     result.extra.update(extra)
     result.extra.setdefault("shield", shield_name(getattr(decider, "config", None)))
     return SeedOutcome(token, None, result, None,

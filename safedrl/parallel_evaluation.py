@@ -1,0 +1,97 @@
+"""Seeded evaluation episodes spread over processes, each with its own decider and env.
+
+A certification of 100 episodes on highway-env takes minutes in one process; its episodes are
+independent (episode i is reset with ``seed + i``, and the decider with its ``reset()``), so
+they can run anywhere. Each worker process builds its decider and env once with a picklable
+``build()`` (a controller reads the state of the env it was built with, so the two are built
+together), plays a contiguous block of the episodes, and hands back their statistics; the
+blocks are put back in episode order. A decider that acts deterministically (greedy agents,
+controllers) gives the same per-episode results as :func:`safedrl.evaluation.evaluate` in one
+process: ``tests/test_parallel_evaluation.py`` checks the episode table.
+
+The decider's diagnostics that add up (``summed_diagnostics``) are summed over the processes;
+of the others, those every process reports alike (a setting: the solver, the horizon) are
+kept, and those that differ (a solver's time percentiles, which describe one process's share)
+are left out, as :func:`safedrl.comparison.comparison_row` does over seeds. Decision times are those of every decision, measured in the workers.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from array import array
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from safedrl.decider import Decider, diagnostic_columns, summed_diagnostics
+from safedrl.evaluation import EvalResult, evaluate, run_episode
+from safedrl.safety import EpisodeStats
+from safedrl.seeding import seed_everything, single_thread_torch
+
+# A picklable function that builds, in the process that calls it, a decider and its env.
+DeciderOnEnv = Callable[[], tuple[Decider, gym.Env]]
+
+
+def blocks(episodes: int, processes: int) -> list[range]:
+    """Contiguous blocks of episode indices, one per process, sizes differing by at most 1."""
+    processes = max(1, min(processes, episodes))
+    size, extra = divmod(episodes, processes)
+    out, start = [], 0
+    for p in range(processes):
+        stop = start + size + (p < extra)
+        out.append(range(start, stop))
+        start = stop
+    return out
+
+
+def _play(build: DeciderOnEnv, seed: int, indices: range
+          ) -> tuple[list[EpisodeStats], np.ndarray, dict[str, Any], tuple[str, ...],
+                     dict[str, str]]:
+    """A worker's share: the episodes ``indices`` (reset with ``seed + i``)."""
+    single_thread_torch()
+    decider, env = build()
+    try:
+        seed_everything(seed)  # as the one-process evaluation does before its first episode
+        times: array = array("d")
+        stats = [run_episode(env, decider, seed + i, times) for i in indices]
+    finally:
+        env.close()
+    diagnostics = getattr(decider, "diagnostics", None)
+    extra = dict(diagnostics()) if callable(diagnostics) else {}
+    return (stats, np.frombuffer(times, dtype=np.float64).copy(), extra,
+            summed_diagnostics(decider), diagnostic_columns(decider))
+
+
+def evaluate_in_processes(build: DeciderOnEnv, episodes: int, seed: int, processes: int,
+                          name: str = "decider", env_name: str = "") -> EvalResult:
+    """Evaluate ``build()``'s decider on ``episodes`` episodes seeded ``seed, seed + 1, …``,
+    over up to ``processes`` spawned processes (one: in this process, exactly
+    :func:`~safedrl.evaluation.evaluate`)."""
+    if episodes <= 0:
+        raise ValueError(f"episodes must be positive, got {episodes}")
+    if processes <= 1 or episodes == 1:
+        decider, env = build()
+        try:
+            seed_everything(seed)
+            return evaluate(decider, env, episodes, seed, name, env_name)
+        finally:
+            env.close()
+    parts = blocks(episodes, processes)
+    # Spawned, not forked: a forked child inherits torch's thread pools and locks.
+    with ProcessPoolExecutor(len(parts), mp_context=multiprocessing.get_context("spawn")) as pool:
+        results = list(pool.map(_play, [build] * len(parts), [seed] * len(parts), parts))
+    stats = [s for part, *_ in results for s in part]
+    times = np.concatenate([t for _, t, *_ in results])
+    summed = results[0][3]
+    extra: dict[str, Any] = {}
+    for key, first in results[0][2].items():
+        values = [r[2].get(key) for r in results]
+        if key in summed and all(isinstance(v, int) for v in values):
+            extra[key] = sum(values)
+        elif all(v == first for v in values):  # a setting (the solver, the horizon): all agree
+            extra[key] = first
+    return EvalResult(name, env_name or "env", seed, stats, times, extra, summed,
+                      results[0][4])

@@ -1,0 +1,104 @@
+"""Several copies of a run's env stepped together, as gymnasium vector envs.
+
+One env runs in this process (``SyncVectorEnv``); several run one subprocess each
+(``AsyncVectorEnv``): PyBullet and highway-env spend their time in the simulation, which a
+subprocess per env spreads over the cores. Either way the autoreset mode is gymnasium's
+``SAME_STEP``: an env that ends an episode is reset inside the same ``step``, its real final
+observation and the final step's ``info`` arrive in ``info["final_obs"]`` and
+``info["final_info"]``. :func:`transitions` unpacks a step into one transition per env, so that no
+transition crosses an episode boundary and a truncated episode bootstraps from its real last
+observation.
+
+The subprocesses are spawned, not forked (a forked child inherits torch's thread pools and
+locks in whatever state they were in), and each builds its env with the run's env maker.
+"""
+
+from __future__ import annotations
+
+import signal
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
+
+MAX_ENVS = 256  # envs of one run: more subprocesses than any machine here has cores for
+
+
+class _InSubprocess:
+    """Builds the env inside its subprocess, which first stops listening to Ctrl-C: a
+    terminal's SIGINT reaches the whole process group, and the run (this process) ends its
+    envs itself, after it has kept its checkpoint; an env that died first would end the run in
+    a traceback instead. A subprocess whose parent is gone ends at its pipe's end of file."""
+
+    def __init__(self, make_one: Callable[[], gym.Env]):
+        self.make_one = make_one
+
+    def __call__(self) -> gym.Env:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        return self.make_one()
+
+
+def make_vector_env(make_one: Callable[[], gym.Env], n: int) -> VectorEnv:
+    """``n`` copies of ``make_one()``: in this process for one, a subprocess each otherwise."""
+    if n < 1:
+        raise ValueError(f"a vector env needs at least one env, got {n}")
+    if n == 1:
+        return SyncVectorEnv([make_one], autoreset_mode=AutoresetMode.SAME_STEP)
+    return AsyncVectorEnv([_InSubprocess(make_one)] * n, autoreset_mode=AutoresetMode.SAME_STEP,
+                          context="spawn")
+
+
+@dataclass
+class Transition:
+    """One env's part of a vector step."""
+
+    next_obs: Any  # the real next observation: the final one where the episode ended
+    reward: float
+    terminated: bool
+    truncated: bool
+    info: dict[str, Any]  # the step's own info (the final step's, where the episode ended)
+
+
+def _info_of(info: dict[str, Any], i: int) -> dict[str, Any]:
+    """Env ``i``'s entries of a vector info dict (gymnasium marks each with ``_key``)."""
+    out = {}
+    for key, value in info.items():
+        if key.startswith("_") or key in ("final_obs", "final_info"):
+            continue
+        mask = info.get(f"_{key}")
+        if mask is None or mask[i]:
+            out[key] = _info_of(value, i) if isinstance(value, dict) else value[i]
+    return out
+
+
+def transitions(obs: np.ndarray, rewards: np.ndarray, terminated: np.ndarray,
+                truncated: np.ndarray, info: dict[str, Any]) -> list[Transition]:
+    """One :class:`Transition` per env of a ``SAME_STEP`` vector step; ``obs`` is what the
+    envs observe next (a reset observation where an episode ended)."""
+    done = np.logical_or(terminated, truncated)
+    final_obs: Sequence[Any] = info.get("final_obs", ())
+    final_info: dict[str, Any] = info.get("final_info", {})
+    out = []
+    for i in range(len(rewards)):
+        if done[i]:
+            out.append(Transition(final_obs[i], float(rewards[i]), bool(terminated[i]),
+                                  bool(truncated[i]), _info_of(final_info, i)))
+        else:
+            out.append(Transition(obs[i], float(rewards[i]), False, False, _info_of(info, i)))
+    return out
+
+
+def close_quietly(env: gym.Env | VectorEnv) -> None:
+    """Close ``env``. Subprocess envs are terminated rather than asked: a run stopped by Ctrl-C
+    or SIGTERM may have left them inside a step, whose answer would then meet a closed pipe
+    (a traceback per env); they hold nothing that a clean close would keep."""
+    if isinstance(env, AsyncVectorEnv):
+        env.close(terminate=True)
+    else:
+        env.close()
+
+
+__all__ = ["MAX_ENVS", "Transition", "close_quietly", "make_vector_env", "transitions"]
