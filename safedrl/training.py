@@ -40,7 +40,7 @@ import gymnasium as gym
 import numpy as np
 
 from safedrl.agents import AGENTS, Agent
-from safedrl.agents.base import size_problem
+from safedrl.agents.base import device_problem, size_problem
 from safedrl.checkpoint import save_checkpoint
 from safedrl.config import apply_overrides, config_to_dict
 from safedrl.errors import DiskFull, UsageError, is_disk_full
@@ -97,6 +97,7 @@ class RunSpec:
     threshold: float | None = None
     backup_maker: BackupMaker | None = None
     envs: int = 1  # copies of the env stepped together (safedrl.vector)
+    device: str = "cpu"  # where the agent's networks and updates run: cpu, cuda[:N] or auto
 
     def make_env(self) -> gym.Env:
         """One env of this run: shielded by the backup controller when the config says so."""
@@ -137,6 +138,12 @@ def check_episodes(episodes: int, flag: str = "--episodes") -> None:
 def check_envs(envs: int, flag: str = "--envs") -> None:
     if not 1 <= envs <= MAX_ENVS:
         raise UsageError(f"{flag} must be a number of envs in [1, {MAX_ENVS}], got {envs}")
+
+
+def check_device(device: str) -> None:
+    problem = device_problem(device)
+    if problem:
+        raise UsageError(problem)
 
 
 def check_workers(workers: int, flag: str = "--workers") -> None:
@@ -197,6 +204,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                 out: str | Path | None = None, runs_root: str | Path = "runs",
                 eval_every: int | None = None, eval_episodes: int = 10,
                 progress: bool = True, tensorboard: bool = True, envs: int = 1,
+                device: str = "cpu",
                 *, env_maker: EnvMaker, backup_maker: BackupMaker | None = None) -> RunSpec:
     """Check every input of a run and choose its folder; raises UsageError on bad input."""
     if steps <= 0:
@@ -205,6 +213,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
         raise UsageError(f"--steps must be at most {MAX_STEPS:,} env steps, got {steps:.3g}")
     check_seed(seed)
     check_envs(envs)
+    check_device(device)
     check_episodes(eval_episodes, "--eval-episodes")
     if eval_every is not None and eval_every <= 0:
         raise UsageError(f"--eval-every must be positive, got {eval_every}")
@@ -251,7 +260,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
         every = steps
     return RunSpec(agent, env, env_id, steps, seed, config, preset, run_dir, every,
                    eval_episodes, env_maker, progress=progress, tensorboard=tensorboard,
-                   threshold=threshold, backup_maker=backup_maker, envs=envs)
+                   threshold=threshold, backup_maker=backup_maker, envs=envs, device=device)
 
 
 @dataclass
@@ -337,7 +346,7 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     config_dict = config_to_dict(spec.config)
     (run_dir / "config.json").write_text(to_json({
         "agent": spec.agent, "env": spec.env, "env_id": spec.env_id, "seed": spec.seed,
-        "steps": spec.steps, "envs": spec.envs, "preset": spec.preset,
+        "steps": spec.steps, "envs": spec.envs, "device": spec.device, "preset": spec.preset,
         "eval_every": spec.eval_every,
         "eval_episodes": spec.eval_episodes, "eval_seed": EVAL_SEED,
         "reward_threshold": spec.threshold, "config": config_dict,
@@ -348,7 +357,7 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     env = make_vector_env(spec.make_env, spec.envs)
     eval_env = spec.make_env()
     agent = AGENTS[spec.agent](env.single_observation_space, env.single_action_space,
-                               spec.config, spec.seed)
+                               spec.config, spec.seed, device=spec.device)
     agent.use_envs(spec.envs)
     env.single_action_space.seed(spec.seed)
 

@@ -30,7 +30,7 @@ class Agent(ABC):
     presets: ClassVar[dict[str, dict[str, Any]]] = {}
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space, config: Any,
-                 seed: int = 0):
+                 seed: int = 0, device: str = "cpu"):
         problem = self.unsupported(observation_space, action_space)
         if problem:
             raise ValueError(problem)
@@ -39,6 +39,9 @@ class Agent(ABC):
         self.config = config
         self.seed = seed
         self.rng = np.random.default_rng(seed)
+        # Where the networks and their updates live; the env's arrays cross over in
+        # obs_tensor and come back with .cpu(). "cpu" keeps the one-thread CPU path.
+        self.device = resolve_device(device)
 
     # Whether it keeps one lane of pending decisions and episode state per env (use_envs):
     # an agent that does not trains from one env only.
@@ -148,9 +151,35 @@ class Agent(ABC):
         self.load_extra_state(state.get("extra", {}))
 
 
-def obs_tensor(obs: Any) -> torch.Tensor:
-    """One observation as a float32 batch of one."""
-    return torch.as_tensor(np.asarray(obs, dtype=np.float32)).unsqueeze(0)
+def obs_tensor(obs: Any, device: torch.device | None = None) -> torch.Tensor:
+    """One observation as a float32 batch of one, on ``device`` (default the CPU)."""
+    x = torch.as_tensor(np.asarray(obs, dtype=np.float32)).unsqueeze(0)
+    return x if device is None or device.type == "cpu" else x.to(device)
+
+
+DEVICES = ("cpu", "cuda", "auto")
+
+
+def device_problem(name: str) -> str | None:
+    """Why ``name`` (cpu, cuda, cuda:N or auto) cannot be used on this machine, or None."""
+    if name not in DEVICES and not (name.startswith("cuda:") and name[5:].isdigit()):
+        return f"--device must be one of {', '.join(DEVICES)} (or cuda:N), got {name!r}"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        return (f"--device {name}: this machine has no CUDA device that torch "
+                f"{torch.__version__} can use (the CPU wheel has none; see the README)")
+    if name.startswith("cuda:") and int(name[5:]) >= torch.cuda.device_count():
+        return f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)"
+    return None
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` is the first CUDA device where there is one, else the CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    problem = device_problem(name)
+    if problem:
+        raise ValueError(problem)
+    return torch.device(name)
 
 
 def available_memory() -> int | None:

@@ -103,16 +103,20 @@ class DQN(Agent):
         return super().unsupported(observation_space, action_space)
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space,
-                 config: DQNConfig | None = None, seed: int = 0):
-        super().__init__(observation_space, action_space, config or DQNConfig(), seed)
+                 config: DQNConfig | None = None, seed: int = 0, device: str = "cpu"):
+        super().__init__(observation_space, action_space, config or DQNConfig(), seed,
+                         device=device)
         cfg = self.config
         obs_dim = int(np.prod(observation_space.shape))
         self.n_actions = int(action_space.n)
-        self.q = mlp(obs_dim, self.n_actions, cfg.topology, cfg.activation)
-        self.q_target = mlp(obs_dim, self.n_actions, cfg.topology, cfg.activation)
+        # Built on the CPU (the seed alone fixes the first weights), then moved.
+        self.q = mlp(obs_dim, self.n_actions, cfg.topology, cfg.activation).to(self.device)
+        self.q_target = mlp(obs_dim, self.n_actions, cfg.topology,
+                            cfg.activation).to(self.device)
         self.q_target.load_state_dict(self.q.state_dict())
         self.q_target.requires_grad_(False)
-        # The fused CPU kernel is markedly faster than the per-tensor loop for small MLPs.
+        # The fused kernel (CPU or CUDA) is markedly faster than the per-tensor loop for
+        # small MLPs.
         self.optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.lr, fused=True)
         self.buffer = ReplayBuffer(cfg.buffer_size, observation_space.shape, (), np.int64)
         self.loss_fn = F.smooth_l1_loss if cfg.loss == "huber" else F.mse_loss
@@ -125,11 +129,11 @@ class DQN(Agent):
         if explore and self.config.exploration == "epsilon" and self.rng.random() < self.epsilon:
             return int(self.rng.integers(self.n_actions))
         with torch.no_grad():
-            q = self.q(obs_tensor(obs))[0]
+            q = self.q(obs_tensor(obs, self.device))[0]
         if explore and self.config.exploration == "boltzmann":
-            p = torch.softmax(q / self.temperature, dim=0).double().numpy()
+            p = torch.softmax(q / self.temperature, dim=0).double().cpu().numpy()
             return int(self.rng.choice(self.n_actions, p=p / p.sum()))
-        return int(q.argmax())
+        return int(q.argmax().cpu())
 
     def _decay_exploration(self) -> None:
         cfg = self.config
@@ -175,15 +179,16 @@ class DQN(Agent):
     def _update_round(self) -> dict[str, float]:
         cfg = self.config
         buf = self.buffer
-        loss_sum = torch.zeros(())
-        q_sum = torch.zeros(())
+        dev = self.device  # .to() of a CPU tensor to the CPU is the tensor itself: no copy
+        loss_sum = torch.zeros((), device=dev)
+        q_sum = torch.zeros((), device=dev)
         for _ in range(cfg.gradient_steps):
             idx = buf.sample_indices(self.rng, cfg.batch_size)
-            obs = torch.from_numpy(buf.obs[idx])
-            actions = torch.from_numpy(buf.actions[idx]).unsqueeze(1)
-            y = self.td_targets(torch.from_numpy(buf.rewards[idx]),
-                                torch.from_numpy(buf.next_obs[idx]),
-                                torch.from_numpy(buf.terminated[idx]))
+            obs = torch.from_numpy(buf.obs[idx]).to(dev)
+            actions = torch.from_numpy(buf.actions[idx]).to(dev).unsqueeze(1)
+            y = self.td_targets(torch.from_numpy(buf.rewards[idx]).to(dev),
+                                torch.from_numpy(buf.next_obs[idx]).to(dev),
+                                torch.from_numpy(buf.terminated[idx]).to(dev))
             q_sa = self.q(obs).gather(1, actions).squeeze(1)
             loss = self.loss_fn(q_sa, y)
             self.optimizer.zero_grad(set_to_none=True)
@@ -194,7 +199,7 @@ class DQN(Agent):
             loss_sum += loss.detach()
             q_sum += q_sa.detach().mean()
         n = cfg.gradient_steps
-        return {"loss": float(loss_sum) / n, "q_mean": float(q_sum) / n,
+        return {"loss": float(loss_sum.cpu()) / n, "q_mean": float(q_sum.cpu()) / n,
                 "epsilon": self.epsilon}
 
     # -- checkpoints ----------------------------------------------------------------------

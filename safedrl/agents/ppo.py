@@ -153,11 +153,14 @@ class PPO(Agent):
     trains_from_several_envs = True
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space,
-                 config: PPOConfig | None = None, seed: int = 0):
-        super().__init__(observation_space, action_space, config or self.Config(), seed)
+                 config: PPOConfig | None = None, seed: int = 0, device: str = "cpu"):
+        super().__init__(observation_space, action_space, config or self.Config(), seed,
+                         device)
         cfg = self.config
         obs_dim = int(np.prod(observation_space.shape))
-        self.net = ActorCritic(obs_dim, action_space, cfg)
+        # Built on the CPU (the same initial weights on every device), then moved: before the
+        # optimizer is made, which must see the parameters where they will be trained.
+        self.net = ActorCritic(obs_dim, action_space, cfg).to(self.device)
         self.optimizer = self.make_optimizer()
         if not self.net.discrete:
             self.low = action_space.low.astype(np.float32)
@@ -205,12 +208,12 @@ class PPO(Agent):
 
     def act(self, obs: Any, explore: bool = False, env: int = 0) -> Any:
         with torch.no_grad():
-            x = obs_tensor(obs)
+            x = obs_tensor(obs, self.device)
             if not explore:
-                return self._env_action(self.net.mode(self.net.dist(x))[0].numpy())
+                return self._env_action(self.net.mode(self.net.dist(x))[0].cpu().numpy())
             action, log_prob = self.net.sample(x)
             value, cost_value = self.net.value(x)[0].tolist()
-        a = action[0].numpy()
+        a = action[0].cpu().numpy()
         self._pending[env] = (obs, a, float(log_prob[0]), value, cost_value)
         return self._env_action(a)
 
@@ -223,7 +226,7 @@ class PPO(Agent):
     def values(self, obs: Any) -> tuple[float, float]:
         """(reward value, cost value) of one observation."""
         with torch.no_grad():
-            value, cost_value = self.net.value(obs_tensor(obs))[0].tolist()
+            value, cost_value = self.net.value(obs_tensor(obs, self.device))[0].tolist()
         return value, cost_value
 
     # -- learning -------------------------------------------------------------------------
@@ -240,8 +243,9 @@ class PPO(Agent):
             # policy that was asked (the behaviour policy of this step).
             p_action = np.asarray(action, dtype=self.buffer.actions.dtype)
             with torch.no_grad():
-                d = self.net.dist(obs_tensor(p_obs))
-                log_prob = float(self.net.log_prob(d, torch.as_tensor(p_action).unsqueeze(0))[0])
+                d = self.net.dist(obs_tensor(p_obs, self.device))
+                a = torch.as_tensor(p_action).unsqueeze(0).to(self.device)
+                log_prob = float(self.net.log_prob(d, a)[0])
         buf = self.buffer
         buf.add(p_obs, p_action, log_prob, reward, cost, value, cost_value, lane=env)
         if terminated:
@@ -268,18 +272,20 @@ class PPO(Agent):
         buf = self.buffer
         data = self.targets()
         n = buf.pos
-        obs = torch.from_numpy(buf.obs[:n])
-        actions = torch.from_numpy(buf.actions[:n])
-        old_log_probs = torch.from_numpy(buf.log_probs[:n])
-        adv_all = torch.from_numpy(self.advantages(data))
-        returns = torch.from_numpy(np.stack([data["returns"], data["cost_returns"]], axis=1))
+        dev = self.device  # .to() of a CPU tensor to the CPU is the tensor itself: no copy
+        obs = torch.from_numpy(buf.obs[:n]).to(dev)
+        actions = torch.from_numpy(buf.actions[:n]).to(dev)
+        old_log_probs = torch.from_numpy(buf.log_probs[:n]).to(dev)
+        adv_all = torch.from_numpy(self.advantages(data)).to(dev)
+        returns = torch.from_numpy(np.stack([data["returns"], data["cost_returns"]],
+                                            axis=1)).to(dev)
         stats = {"policy_loss": 0.0, "value_loss": 0.0, "cost_value_loss": 0.0, "entropy": 0.0,
                  "approx_kl": 0.0, "clip_fraction": 0.0}
         params = list(self.net.parameters())
         batches = 0
         for _ in range(cfg.n_epochs):
             # Shuffle the rollout once per epoch; minibatches are then contiguous slices.
-            order = torch.from_numpy(self.rng.permutation(n))
+            order = torch.from_numpy(self.rng.permutation(n)).to(dev)
             e_obs, e_actions, e_old_log_probs, e_adv, e_returns = (
                 t[order] for t in (obs, actions, old_log_probs, adv_all, returns))
             for start in range(0, n, cfg.batch_size):

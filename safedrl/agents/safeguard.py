@@ -83,8 +83,9 @@ class Safeguard(PPO):
     Config = SafeguardConfig
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space,
-                 config: SafeguardConfig | None = None, seed: int = 0):
-        super().__init__(observation_space, action_space, config or SafeguardConfig(), seed)
+                 config: SafeguardConfig | None = None, seed: int = 0, device: str = "cpu"):
+        super().__init__(observation_space, action_space, config or SafeguardConfig(), seed,
+                         device)
         cfg = self.config
         self.lagrangian = PIDLagrangian(cfg.pid_kp, cfg.pid_ki, cfg.pid_kd, limit=cfg.epsilon,
                                         max_multiplier=cfg.max_multiplier)

@@ -37,6 +37,7 @@ exactly (episode cost, violations and their bound); the constrained agents own t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -126,6 +127,35 @@ class TwinCritic(nn.Module):
         return self.q1(torch.cat((obs, action), dim=1)).squeeze(1)
 
 
+class _Staging:
+    """Host arrays that the updates use as tensors on a CUDA device: the arrays are views of
+    one pinned buffer, sent in one non-blocking copy into a device buffer of the same layout.
+    ``wait`` (before writing the arrays) holds until the last copy has read them."""
+
+    def __init__(self, shapes: dict[str, tuple[int, ...]], device: torch.device):
+        sizes = {k: math.prod(shape) for k, shape in shapes.items()}
+        self.host = torch.zeros(sum(sizes.values()), pin_memory=True)
+        self.on_device = torch.zeros(sum(sizes.values()), device=device)
+        flat = self.host.numpy()
+        self.arrays: dict[str, np.ndarray] = {}
+        self.tensors: dict[str, torch.Tensor] = {}
+        start = 0
+        for key, shape in shapes.items():
+            end = start + sizes[key]
+            self.arrays[key] = flat[start:end].reshape(shape)
+            self.tensors[key] = self.on_device[start:end].view(shape)
+            start = end
+        self.device = device
+        self.copied = torch.cuda.Event()
+
+    def wait(self) -> None:
+        self.copied.synchronize()  # at once if no copy was recorded yet
+
+    def upload(self) -> None:
+        self.on_device.copy_(self.host, non_blocking=True)
+        self.copied.record(torch.cuda.current_stream(self.device))
+
+
 class TD3(Agent):
     name = "td3"
     # A transition is all it keeps of a step: several envs only interleave the replay's
@@ -146,8 +176,9 @@ class TD3(Agent):
         return super().unsupported(observation_space, action_space)
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space,
-                 config: TD3Config | None = None, seed: int = 0):
-        super().__init__(observation_space, action_space, config or TD3Config(), seed)
+                 config: TD3Config | None = None, seed: int = 0, device: str = "cpu"):
+        super().__init__(observation_space, action_space, config or TD3Config(), seed,
+                         device=device)
         cfg = self.config
         obs_dim = int(observation_space.shape[0])
         act_dim = int(action_space.shape[0])
@@ -158,36 +189,48 @@ class TD3(Agent):
         self.center = (high + low) / 2
         self.half = (high - low) / 2
 
-        self.actor = mlp(obs_dim, act_dim, cfg.topology, cfg.activation).append(nn.Tanh())
-        self.actor_target = mlp(obs_dim, act_dim, cfg.topology, cfg.activation).append(nn.Tanh())
-        self.critic = TwinCritic(obs_dim, act_dim, cfg.topology, cfg.activation)
-        self.critic_target = TwinCritic(obs_dim, act_dim, cfg.topology, cfg.activation)
+        # Built on the CPU (the seed alone fixes the first weights), then moved.
+        dev = self.device
+        self.actor = mlp(obs_dim, act_dim, cfg.topology, cfg.activation).append(nn.Tanh()).to(dev)
+        self.actor_target = mlp(obs_dim, act_dim, cfg.topology,
+                                cfg.activation).append(nn.Tanh()).to(dev)
+        self.critic = TwinCritic(obs_dim, act_dim, cfg.topology, cfg.activation).to(dev)
+        self.critic_target = TwinCritic(obs_dim, act_dim, cfg.topology, cfg.activation).to(dev)
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.actor_target.requires_grad_(False)
         self.critic_target.requires_grad_(False)
-        # The fused CPU kernel is markedly faster than the per-tensor loop for small MLPs.
+        # The fused kernel (CPU or CUDA) is markedly faster than the per-tensor loop for
+        # small MLPs.
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, fused=True)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, fused=True)
 
         self.buffer = ReplayBuffer(cfg.buffer_size, observation_space.shape, (act_dim,))
         # Target-policy noise has its own generator, so the agent's seed alone fixes it.
-        self.generator = torch.Generator().manual_seed(seed)
+        # (On a CUDA device the generator lives there: its stream differs from the CPU's.)
+        self.generator = torch.Generator(device=dev).manual_seed(seed)
         # Preallocated: one observation for act(), one sampled batch and its smoothing noise
-        # for the updates (numpy arrays and the tensors that share their memory).
-        self._obs = np.zeros((1, obs_dim), dtype=np.float32)
-        self._obs_t = torch.from_numpy(self._obs)
+        # for the updates. On the CPU, numpy arrays and the tensors that share their memory;
+        # on a GPU, pinned host arrays copied to device tensors at each use (_Staging).
         b = cfg.batch_size
-        self._batch = {
-            "obs": np.zeros((b, obs_dim), dtype=np.float32),
-            "actions": np.zeros((b, act_dim), dtype=np.float32),
-            "rewards": np.zeros(b, dtype=np.float32),
-            "costs": np.zeros(b, dtype=np.float32),
-            "next_obs": np.zeros((b, obs_dim), dtype=np.float32),
-            "terminated": np.zeros(b, dtype=np.float32),
-        }
-        self._batch_t = {k: torch.from_numpy(v) for k, v in self._batch.items()}
-        self._noise = torch.zeros(b, act_dim)
+        batch_shapes = {"obs": (b, obs_dim), "actions": (b, act_dim), "rewards": (b,),
+                        "costs": (b,), "next_obs": (b, obs_dim), "terminated": (b,)}
+        self._obs_staging: _Staging | None = None
+        self._batch_staging: _Staging | None = None
+        if dev.type == "cpu":
+            self._obs = np.zeros((1, obs_dim), dtype=np.float32)
+            self._obs_t = torch.from_numpy(self._obs)
+            self._batch = {k: np.zeros(shape, dtype=np.float32)
+                           for k, shape in batch_shapes.items()}
+            self._batch_t = {k: torch.from_numpy(v) for k, v in self._batch.items()}
+        else:
+            self._obs_staging = _Staging({"obs": (1, obs_dim)}, dev)
+            self._obs, self._obs_t = (self._obs_staging.arrays["obs"],
+                                      self._obs_staging.tensors["obs"])
+            self._batch_staging = _Staging(batch_shapes, dev)
+            self._batch = self._batch_staging.arrays
+            self._batch_t = self._batch_staging.tensors
+        self._noise = torch.zeros(b, act_dim, device=dev)
         self.steps = 0  # env steps observed
         self.updates = 0  # critic updates done; the actor moves when this is a multiple of d
         self.actor_updates = 0
@@ -198,9 +241,13 @@ class TD3(Agent):
         if explore and self.steps < cfg.learning_starts:
             unit = self.rng.uniform(-1.0, 1.0, size=self.act_dim).astype(np.float32)
         else:
+            if self._obs_staging is not None:
+                self._obs_staging.wait()
             self._obs[0] = obs
+            if self._obs_staging is not None:
+                self._obs_staging.upload()
             with torch.inference_mode():
-                unit = self.actor(self._obs_t)[0].numpy()
+                unit = self.actor(self._obs_t)[0].cpu().numpy()
             if explore and cfg.exploration_noise > 0:
                 noise = self.rng.normal(0.0, cfg.exploration_noise, size=self.act_dim)
                 unit = np.clip(unit + noise, -1.0, 1.0).astype(np.float32)
@@ -227,10 +274,14 @@ class TD3(Agent):
         """One uniform batch, gathered into the preallocated arrays (no new batch tensors)."""
         idx = self.buffer.sample_indices(self.rng, self.config.batch_size)
         buf = self.buffer
+        if self._batch_staging is not None:
+            self._batch_staging.wait()
         for key, column in (("obs", buf.obs), ("actions", buf.actions), ("rewards", buf.rewards),
                             ("costs", buf.costs), ("next_obs", buf.next_obs),
                             ("terminated", buf.terminated)):
             np.take(column, idx, axis=0, out=self._batch[key], mode="clip")
+        if self._batch_staging is not None:
+            self._batch_staging.upload()
         return self._batch_t
 
     def target_action(self, next_obs: torch.Tensor) -> torch.Tensor:

@@ -171,8 +171,9 @@ class _SegmentReplay:
         self.size = min(self.size + 1, self.capacity)
         return index
 
-    def batch(self, idx: np.ndarray) -> tuple[torch.Tensor, ...]:
-        return tuple(torch.from_numpy(c[idx]) for c in self.columns())
+    def batch(self, idx: np.ndarray, device: torch.device) -> tuple[torch.Tensor, ...]:
+        # .to() of a CPU tensor to the CPU is the tensor itself: no copy.
+        return tuple(torch.from_numpy(c[idx]).to(device) for c in self.columns())
 
 
 @dataclass
@@ -221,13 +222,17 @@ class TRACE(Agent):
     Config = TRACEConfig
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space,
-                 config: TRACEConfig | None = None, seed: int = 0):
-        super().__init__(observation_space, action_space, config or TRACEConfig(), seed)
+                 config: TRACEConfig | None = None, seed: int = 0, device: str = "cpu"):
+        super().__init__(observation_space, action_space, config or TRACEConfig(), seed,
+                         device)
         cfg = self.config
         obs_dim = int(np.prod(observation_space.shape))
-        self.policy = _Policy(obs_dim, action_space, cfg)
+        # Built on the CPU (the same initial weights on every device), then moved before the
+        # optimizer is made.
+        self.policy = _Policy(obs_dim, action_space, cfg).to(self.device)
         self.average_policy = copy.deepcopy(self.policy).requires_grad_(False)
-        self.critic = mlp(obs_dim, 2, cfg.topology, cfg.activation, out_gain=1.0)  # V_r, V_c
+        self.critic = mlp(obs_dim, 2, cfg.topology, cfg.activation,  # V_r, V_c
+                          out_gain=1.0).to(self.device)
         self.optimizer = torch.optim.Adam(
             [{"params": self.policy.parameters(), "lr": cfg.lr},
              {"params": self.critic.parameters(), "lr": cfg.critic_lr}], fused=True)
@@ -268,14 +273,14 @@ class TRACE(Agent):
 
     def act(self, obs: Any, explore: bool = False, env: int = 0) -> Any:
         with torch.no_grad():
-            stats = self.policy.statistics(obs_tensor(obs))
+            stats = self.policy.statistics(obs_tensor(obs, self.device))
             if not explore:
                 mode = stats[0].argmax(-1) if self.policy.discrete else stats[0]
-                return self._env_action(mode[0].numpy())
+                return self._env_action(mode[0].cpu().numpy())
             d = self.policy.dist(stats)
             action = d.sample()
             log_prob = float(self.policy.log_prob(d, action)[0])
-        a = action[0].numpy()
+        a = action[0].cpu().numpy()
         # φ too: another lane's segment may update the policy before this lane's observe, and a
         # shielded action's μ must still be the acting policy's (cloned: the Gaussian's log std
         # is a view of the parameter that an update changes in place).
@@ -285,7 +290,8 @@ class TRACE(Agent):
     def _log_prob_of(self, stats: list[torch.Tensor], action: np.ndarray) -> float:
         with torch.no_grad():
             d = self.policy.dist(stats)
-            return float(self.policy.log_prob(d, torch.as_tensor(action).unsqueeze(0))[0])
+            a = torch.as_tensor(action).unsqueeze(0).to(self.device)
+            return float(self.policy.log_prob(d, a)[0])
 
     # -- learning -------------------------------------------------------------------------
     def observe(self, obs, action, reward, cost, next_obs, terminated, truncated, env=0
@@ -342,12 +348,12 @@ class TRACE(Agent):
                 self.lagrangian.update(rate)
                 self.steps_at_lagrange = self.steps
         index = self.replay.add(tuple(c[0] for c in segment.columns()))
-        logs = self._learn(self.replay.batch(np.array([index])))
+        logs = self._learn(self.replay.batch(np.array([index]), self.device))
         stored = self.replay.size * cfg.n_steps
         if cfg.replay_ratio and stored >= max(cfg.replay_start, cfg.n_steps):
             for _ in range(cfg.replay_ratio):
                 idx = self.rng.integers(0, self.replay.size, cfg.batch_segments)
-                replay_logs = self._learn(self.replay.batch(idx))
+                replay_logs = self._learn(self.replay.batch(idx, self.device))
             logs.update({f"replay_{k}": v for k, v in replay_logs.items()
                          if k in ("policy_loss", "value_loss", "rho_mean")})
         logs.update({"lagrange_multiplier": self.lagrangian.multiplier,
@@ -400,7 +406,8 @@ class TRACE(Agent):
         self.optimizer.zero_grad(set_to_none=True)
         # Ascend z in φ (hence −z / n as the gradient of a loss), descend the critics' loss.
         torch.autograd.backward([*stats, cfg.vf_coef * (value_loss + cost_value_loss)],
-                                [*(-zp / n for zp in z_parts), torch.ones(())])
+                                [*(-zp / n for zp in z_parts),
+                                 torch.ones((), device=self.device)])
         if cfg.max_grad_norm > 0:
             nn.utils.clip_grad_norm_([*self.policy.parameters(), *self.critic.parameters()],
                                      cfg.max_grad_norm)

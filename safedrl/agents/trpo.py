@@ -178,8 +178,9 @@ class TRPO(PPO):
     Config = TRPOConfig
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space,
-                 config: TRPOConfig | None = None, seed: int = 0):
-        super().__init__(observation_space, action_space, config or TRPOConfig(), seed)
+                 config: TRPOConfig | None = None, seed: int = 0, device: str = "cpu"):
+        super().__init__(observation_space, action_space, config or TRPOConfig(), seed,
+                         device)
         # The trust region covers the policy's parameters; Adam moves only the critic's.
         self.actor_params = list(self.net.pi.parameters())
         if not self.net.discrete:
@@ -195,13 +196,15 @@ class TRPO(PPO):
         buf = self.buffer
         data = buf.compute(cfg.gamma, cfg.gae_lambda)
         n = buf.pos
-        obs = torch.from_numpy(buf.obs[:n])
-        actions = torch.from_numpy(buf.actions[:n])
-        adv = torch.from_numpy(data["advantages"])
+        dev = self.device  # .to() of a CPU tensor to the CPU is the tensor itself: no copy
+        obs = torch.from_numpy(buf.obs[:n]).to(dev)
+        actions = torch.from_numpy(buf.actions[:n]).to(dev)
+        adv = torch.from_numpy(data["advantages"]).to(dev)
         if cfg.normalize_advantage and n > 1:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         logs = self.policy_step(obs, actions, adv)
-        returns = torch.from_numpy(np.stack([data["returns"], data["cost_returns"]], axis=1))
+        returns = torch.from_numpy(np.stack([data["returns"], data["cost_returns"]],
+                                            axis=1)).to(dev)
         logs.update(self.critic_step(obs, returns))
         logs["cost_advantage_mean"] = float(np.mean(data["cost_advantages"]))
         self.updates += 1
@@ -261,11 +264,11 @@ class TRPO(PPO):
         """Regress both value heads on their GAE returns, minibatch by minibatch."""
         cfg = self.config
         n = len(obs)
-        sums = torch.zeros(2)
+        sums = torch.zeros(2, device=self.device)
         batches = 0
         for _ in range(cfg.n_critic_updates):
             # Shuffle once per epoch; minibatches are then contiguous slices.
-            order = torch.from_numpy(self.rng.permutation(n))
+            order = torch.from_numpy(self.rng.permutation(n)).to(self.device)
             e_obs, e_returns = obs[order], returns[order]
             for start in range(0, n, cfg.batch_size):
                 mb = slice(start, start + cfg.batch_size)

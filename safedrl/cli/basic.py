@@ -24,6 +24,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    "--steps counts env steps summed over them; env i is seeded seed+i")
     t.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override an agent config field (repeatable)")
+    t.add_argument("--device", default="cpu",
+                   help="where the agent's networks and updates run: cpu (default, one torch thread), "
+                   "cuda, cuda:N or auto (cuda where there is one)")
     t.add_argument("--preset", help="a named preset of the agent's config, applied before --set")
     t.add_argument("--out", help="run folder (default runs/<env>/<agent>/<run-id>)")
     t.add_argument("--eval-every", type=count, help="env steps between evaluations "
@@ -94,7 +97,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     spec = prepare_run(args.agent, args.env, args.steps, args.seed, overrides(args.sets),
                        args.preset, args.out, eval_every=args.eval_every,
                        eval_episodes=args.eval_episodes, progress=not args.quiet,
-                       tensorboard=not args.no_tensorboard, envs=args.envs)
+                       tensorboard=not args.no_tensorboard, envs=args.envs,
+                       device=args.device)
     result = train(spec)
     final = result.summary["final_eval"] or {}
     conv = result.summary["interactions_to_convergence"]

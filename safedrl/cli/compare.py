@@ -39,6 +39,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--envs", type=count, default=1, metavar="N",
                    help="envs each training run steps together, one subprocess each when "
                    "N > 1 (default 1); --train-steps counts env steps summed over them")
+    c.add_argument("--device", default="cpu",
+                   help="where the agent's networks and updates run: cpu (default, one torch thread), "
+                   "cuda, cuda:N or auto (cuda where there is one)")
     c.add_argument("--eval-envs", type=count, metavar="N",
                    help="processes each certification's episodes are spread over (default "
                    "--envs); the episodes and their results are the same")
@@ -89,7 +92,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                             [t for t in tokens if kinds[t] == "controller"])
     result = compare(args.env, tokens, episodes=args.episodes, seed=args.seed,
                      train_steps=args.train_steps, seeds=args.seeds, workers=args.workers,
-                     envs=args.envs, eval_envs=args.eval_envs,
+                     envs=args.envs, eval_envs=args.eval_envs, device=args.device,
                      options=options, presets=presets, thresholds=args.thresholds or None,
                      epsilon=args.epsilon, eval_every=args.eval_every,
                      eval_episodes=args.eval_episodes, out=args.out, progress=not args.quiet)

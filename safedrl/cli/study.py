@@ -21,6 +21,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--seeds", type=count, help="training seeds per trial")
     s.add_argument("--envs", type=count, metavar="N",
                    help="envs each run steps together (the study file's envs, default 1)")
+    s.add_argument("--device", help="cpu, cuda, cuda:N or auto (the study file's device, "
+                   "default cpu)")
     s.add_argument("--trials", type=count, help="trials of a tpe or random study")
     s.add_argument("--storage", help="Optuna storage URL (default sqlite:///safedrl-studies.db "
                    "in the working folder; any RDB URL such as postgresql://…, shared by the "
@@ -65,7 +67,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 
     defn, url = prepare_study(args.name, {"agent": args.agent, "env": args.env,
                                           "steps": args.steps, "seeds": args.seeds,
-                                          "envs": args.envs,
+                                          "envs": args.envs, "device": args.device,
                                           "trials": args.trials},
                               args.storage, args.heartbeat, args.workers)
     print(start_line(defn, url, args.workers), file=sys.stderr)
