@@ -56,12 +56,12 @@ class _Peer:
         return int(action) if np.ndim(action) == 0 else action
 
 
-def _ours(world: str, n: int, steps: int, episodes: int) -> dict[str, Any]:
+def _ours(world: str, n: int, steps: int, episodes: int, vector: str) -> dict[str, Any]:
     agent = WORLDS[world]
     with tempfile.TemporaryDirectory() as folder:
         spec = prepare_run(agent, world, steps, 0, {"n_steps": N_STEPS}, None,
                            Path(folder) / "run", eval_every=steps, eval_episodes=1,
-                           progress=False, tensorboard=False, envs=n)
+                           progress=False, tensorboard=False, envs=n, vector=vector)
         start = time.perf_counter()
         run = train(spec)
         wall = time.perf_counter() - start
@@ -75,7 +75,7 @@ def _make(world: str):
     return lambda: make_env(world)
 
 
-def _sb3(world: str, n: int, steps: int, episodes: int) -> dict[str, Any]:
+def _sb3(world: str, n: int, steps: int, episodes: int, vector: str) -> dict[str, Any]:
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
@@ -103,6 +103,9 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--sides", nargs="+", default=["safedrl", "sb3"], choices=["safedrl", "sb3"])
     p.add_argument("--out", type=Path, default=Path("vector_envs.jsonl"))
+    p.add_argument("--vector", default="async", choices=("auto", "sync", "async"),
+                   help="our envs' mode for N > 1 (default async: a subprocess each, as SB3's "
+                   "SubprocVecEnv; the table in docs/speed.md was made so)")
     args = p.parse_args()
     single_thread_torch()
     done = set()
@@ -117,7 +120,8 @@ def main() -> None:
             for side in args.sides:
                 if (world, n, side) in done:
                     continue
-                row = (_ours if side == "safedrl" else _sb3)(world, n, steps, args.eval_episodes)
+                run = _ours if side == "safedrl" else _sb3
+                row = run(world, n, steps, args.eval_episodes, args.vector)
                 s = row.pop("return")
                 row.update({"world": world, "n": n, "steps": steps,
                             "steps_per_s": steps / row["wall_s"],

@@ -51,7 +51,8 @@ from safedrl.reproducible import kernel_record
 from safedrl.safety import DEFAULT_EPSILON, EpisodeStats
 from safedrl.seeding import seed_everything, single_thread_torch
 from safedrl.shield import BackupMaker, deploy, shield_name
-from safedrl.vector import MAX_ENVS, close_quietly, make_vector_env, transitions
+from safedrl.vector import MAX_ENVS, choose_mode, close_quietly, make_vector_env, transitions
+from safedrl.vector import MODES as VECTOR_MODES
 
 EVAL_SEED = 1_000_000  # evaluation episodes use fixed seeds, apart from any training seed
 LOG_EVERY = 1_000  # env steps between TensorBoard points of the agent's diagnostics
@@ -98,6 +99,7 @@ class RunSpec:
     backup_maker: BackupMaker | None = None
     envs: int = 1  # copies of the env stepped together (safedrl.vector)
     device: str = "cpu"  # where the agent's networks and updates run: cpu, cuda[:N] or auto
+    vector: str = "sync"  # how its envs step: in this process ("sync") or a subprocess each
 
     def make_env(self) -> gym.Env:
         """One env of this run: shielded by the backup controller when the config says so."""
@@ -204,7 +206,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                 out: str | Path | None = None, runs_root: str | Path = "runs",
                 eval_every: int | None = None, eval_episodes: int = 10,
                 progress: bool = True, tensorboard: bool = True, envs: int = 1,
-                device: str = "cpu",
+                device: str = "cpu", vector: str = "auto",
                 *, env_maker: EnvMaker, backup_maker: BackupMaker | None = None) -> RunSpec:
     """Check every input of a run and choose its folder; raises UsageError on bad input."""
     if steps <= 0:
@@ -214,6 +216,8 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     check_seed(seed)
     check_envs(envs)
     check_device(device)
+    if vector not in VECTOR_MODES:
+        raise UsageError(f"--vector must be one of {', '.join(VECTOR_MODES)}, got {vector!r}")
     check_episodes(eval_episodes, "--eval-episodes")
     if eval_every is not None and eval_every <= 0:
         raise UsageError(f"--eval-every must be positive, got {eval_every}")
@@ -234,6 +238,8 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
         threshold = probe.spec.reward_threshold if probe.spec else None
         if shield and not problem:
             backup_maker(shield, env_id, probe.unwrapped)  # a UsageError if there is none
+        if not problem:
+            vector = choose_mode(vector, envs, probe)
     finally:
         probe.close()
     if problem:
@@ -260,7 +266,8 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
         every = steps
     return RunSpec(agent, env, env_id, steps, seed, config, preset, run_dir, every,
                    eval_episodes, env_maker, progress=progress, tensorboard=tensorboard,
-                   threshold=threshold, backup_maker=backup_maker, envs=envs, device=device)
+                   threshold=threshold, backup_maker=backup_maker, envs=envs, device=device,
+                   vector=vector)
 
 
 @dataclass
@@ -346,7 +353,8 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     config_dict = config_to_dict(spec.config)
     (run_dir / "config.json").write_text(to_json({
         "agent": spec.agent, "env": spec.env, "env_id": spec.env_id, "seed": spec.seed,
-        "steps": spec.steps, "envs": spec.envs, "device": spec.device, "preset": spec.preset,
+        "steps": spec.steps, "envs": spec.envs, "vector": spec.vector, "device": spec.device,
+        "preset": spec.preset,
         "eval_every": spec.eval_every,
         "eval_episodes": spec.eval_episodes, "eval_seed": EVAL_SEED,
         "reward_threshold": spec.threshold, "config": config_dict,
@@ -354,7 +362,7 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
         "kernels": kernel_record()}, indent=2) + "\n")
 
     # The run's envs (one by default) step together; evaluation has an env of its own.
-    env = make_vector_env(spec.make_env, spec.envs)
+    env = make_vector_env(spec.make_env, spec.envs, spec.vector)
     eval_env = spec.make_env()
     agent = AGENTS[spec.agent](env.single_observation_space, env.single_action_space,
                                spec.config, spec.seed, device=spec.device)

@@ -1,8 +1,11 @@
 """Several copies of a run's env stepped together, as gymnasium vector envs.
 
-One env runs in this process (``SyncVectorEnv``); several run one subprocess each
-(``AsyncVectorEnv``): PyBullet and highway-env spend their time in the simulation, which a
-subprocess per env spreads over the cores. Either way the autoreset mode is gymnasium's
+One env runs in this process (``SyncVectorEnv``). Several run one subprocess each
+(``AsyncVectorEnv``) when a step is slow enough for the cores to share the work (highway-env:
+tens of milliseconds), and in this process too when it is not (CartPole, the PyBullet drone: a
+step costs less than passing it through a pipe): ``mode="auto"`` times a few steps of the
+run's probe env to choose (:func:`choose_mode`). Sync or async, the envs, their seeds and the
+order of their transitions are the same, so the choice changes the speed, not the numbers. Either way the autoreset mode is gymnasium's
 ``SAME_STEP``: an env that ends an episode is reset inside the same ``step``, its real final
 observation and the final step's ``info`` arrive in ``info["final_obs"]`` and
 ``info["final_info"]``. :func:`transitions` unpacks a step into one transition per env, so that no
@@ -16,6 +19,7 @@ locks in whatever state they were in), and each builds its env with the run's en
 from __future__ import annotations
 
 import signal
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -25,6 +29,35 @@ import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
 
 MAX_ENVS = 256  # envs of one run: more subprocesses than any machine here has cores for
+MODES = ("auto", "sync", "async")
+# A step slower than this goes to a subprocess: a pipe round trip with its pickled info costs
+# a fraction of a millisecond, and on few cores the envs share them with the learner.
+SUBPROCESS_STEP_S = 0.005
+
+
+def step_seconds(env: gym.Env, steps: int = 10) -> float:
+    """The median wall time of ``steps`` random steps of ``env`` (reset first, seed 0)."""
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    times = []
+    for _ in range(steps):
+        start = time.perf_counter()
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        times.append(time.perf_counter() - start)
+        if terminated or truncated:
+            env.reset()
+    return float(np.median(times))
+
+
+def choose_mode(mode: str, n: int, probe: gym.Env) -> str:
+    """"sync" or "async" for ``n`` envs like ``probe``; ``auto`` times ``probe``'s steps."""
+    if mode not in MODES:
+        raise ValueError(f"vector mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if n == 1:
+        return "sync"
+    if mode != "auto":
+        return mode
+    return "async" if step_seconds(probe) > SUBPROCESS_STEP_S else "sync"
 
 
 class _InSubprocess:
@@ -41,12 +74,14 @@ class _InSubprocess:
         return self.make_one()
 
 
-def make_vector_env(make_one: Callable[[], gym.Env], n: int) -> VectorEnv:
-    """``n`` copies of ``make_one()``: in this process for one, a subprocess each otherwise."""
+def make_vector_env(make_one: Callable[[], gym.Env], n: int, mode: str = "async"
+                    ) -> VectorEnv:
+    """``n`` copies of ``make_one()``: in this process for one or with ``mode="sync"``, a
+    subprocess each otherwise."""
     if n < 1:
         raise ValueError(f"a vector env needs at least one env, got {n}")
-    if n == 1:
-        return SyncVectorEnv([make_one], autoreset_mode=AutoresetMode.SAME_STEP)
+    if n == 1 or mode == "sync":
+        return SyncVectorEnv([make_one] * n, autoreset_mode=AutoresetMode.SAME_STEP)
     return AsyncVectorEnv([_InSubprocess(make_one)] * n, autoreset_mode=AutoresetMode.SAME_STEP,
                           context="spawn")
 
@@ -101,4 +136,5 @@ def close_quietly(env: gym.Env | VectorEnv) -> None:
         env.close()
 
 
-__all__ = ["MAX_ENVS", "Transition", "close_quietly", "make_vector_env", "transitions"]
+__all__ = ["MAX_ENVS", "MODES", "Transition", "choose_mode", "close_quietly", "make_vector_env",
+           "step_seconds", "transitions"]

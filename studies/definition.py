@@ -7,6 +7,7 @@
     seeds = 1              # runs per trial (seeds 0 … seeds-1); the trial's value is their mean
     envs = 1               # envs each run steps together; steps counts env steps over all
     device = "cpu"         # where the networks and updates run: cpu, cuda, cuda:N or auto
+    vector = "auto"        # envs in this process (sync) or a subprocess each (async)
     sampler = "grid"       # grid, tpe or random
     pruner = "none"        # none, median or hyperband (on the periodic evaluation returns)
     trials = 0             # tpe and random only (required there); the grid runs every point
@@ -39,6 +40,7 @@ from safedrl.errors import UsageError
 from safedrl.training import (
     MAX_SEEDS,
     MAX_STEPS,
+    VECTOR_MODES,
     build_config,
     check_device,
     check_envs,
@@ -49,7 +51,7 @@ from safedrl.training import (
 SAMPLERS = ("grid", "tpe", "random")
 PRUNERS = ("none", "median", "hyperband")
 
-STUDY_KEYS = {"agent", "env", "steps", "seeds", "envs", "device", "sampler", "pruner", "trials", "epsilon",
+STUDY_KEYS = {"agent", "env", "steps", "seeds", "envs", "vector", "device", "sampler", "pruner", "trials", "epsilon",
               "eval_episodes", "eval_every", "certify_episodes", "description"}
 
 
@@ -73,6 +75,7 @@ class StudyDef:
     seeds: int = 1
     envs: int = 1  # envs each run steps together (safedrl.vector); --steps sums over them
     device: str = "cpu"  # where the agents' networks and updates run
+    vector: str = "auto"  # how a run's envs step: auto, sync or async (safedrl.vector)
     sampler: str = "grid"
     pruner: str = "none"
     trials: int = 0
@@ -167,7 +170,7 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
     for key in ("agent", "env", "steps"):
         if key not in study:
             raise _fail(path, f"[study] needs {key!r}")
-    for key in ("agent", "env", "sampler", "pruner", "description", "device"):
+    for key in ("agent", "env", "sampler", "pruner", "description", "device", "vector"):
         if key in study and not isinstance(study[key], str):
             raise _fail(path, f"[study] {key} must be a string, got {study[key]!r}")
     agent = study["agent"]
@@ -194,6 +197,9 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
         check_epsilon(epsilon, "[study] epsilon")
         check_envs(study.get("envs", 1), "[study] envs")
         check_device(study.get("device", "cpu"))
+        if study.get("vector", "auto") not in VECTOR_MODES:
+            raise UsageError(f"[study] vector must be one of {', '.join(VECTOR_MODES)}, got "
+                             f"{study['vector']!r}")
     except UsageError as exc:
         raise _fail(path, str(exc)) from None
     sampler = study.get("sampler", "grid")
@@ -222,6 +228,7 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
     defn = StudyDef(name=path.stem, path=path, agent=agent, env=study["env"],
                     steps=study["steps"], seeds=study.get("seeds", 1),
                     envs=study.get("envs", 1), device=study.get("device", "cpu"),
+                    vector=study.get("vector", "auto"),
                     sampler=sampler,
                     pruner=pruner, eval_every=study.get("eval_every"),
                     trials=study.get("trials", 0), epsilon=float(epsilon),

@@ -46,12 +46,12 @@ def test_a_finished_episode_hands_its_real_final_observation_and_info():
         single.close()
 
 
-def _run(tmp_path: Path, name: str, steps: int, envs: int) -> Path:
+def _run(tmp_path: Path, name: str, steps: int, envs: int, vector: str = "async") -> Path:
     out = tmp_path / name
     spec = prepare_run("dqn", "cartpole", steps, 0, {"learning_starts": 200, "train_freq": 64,
                                                      "gradient_steps": 8},
                        out=out, eval_every=steps // 2, eval_episodes=2, progress=False,
-                       tensorboard=False, envs=envs)
+                       tensorboard=False, envs=envs, vector=vector)
     result = train(spec)
     assert result.status == "finished" and result.steps_done == steps
     return out
@@ -76,6 +76,16 @@ def test_two_envs_count_env_steps_and_repeat_their_numbers(tmp_path):
     # budget, the rest being the two episodes still running at the end.
     assert sum(int(r["length"]) for r in episodes) <= 1_001
     assert '"envs": 2' in (a / "config.json").read_text()
+
+
+def test_envs_in_this_process_or_in_subprocesses_give_the_same_numbers(tmp_path):
+    sync = _run(tmp_path, "sync", 600, 2, "sync")
+    subprocesses = _run(tmp_path, "async", 600, 2, "async")
+    assert _metrics(sync) == _metrics(subprocesses)
+    assert (sync / "episodes.csv").read_text() == (subprocesses / "episodes.csv").read_text()
+    # CartPole steps in microseconds: "auto" keeps its envs in this process.
+    spec = prepare_run("dqn", "cartpole", 100, out=tmp_path / "auto", envs=2, progress=False)
+    assert spec.vector == "sync"
 
 
 @pytest.mark.parametrize("value, message", [
@@ -117,7 +127,8 @@ def _alive(pid: int) -> bool:
 def test_a_stopped_run_leaves_no_env_subprocess(tmp_path, sig):
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "safedrl.cli", "train", "dqn", "cartpole",
-                             "--steps", "10000000", "--envs", "2", "--eval-every", "2000",
+                             "--steps", "10000000", "--envs", "2", "--vector", "async",
+                             "--eval-every", "2000",
                              "--eval-episodes", "1", "--quiet", "--no-tensorboard",
                              "--out", str(out)],
                             cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,

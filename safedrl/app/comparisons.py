@@ -88,7 +88,7 @@ def split_options(sets: Mapping[str, Any], agents: Sequence[str],
 
 def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int = 0,
             train_steps: int | None = None, seeds: int = 1, workers: int = 1, envs: int = 1,
-            eval_envs: int | None = None, device: str = "cpu",
+            eval_envs: int | None = None, device: str = "cpu", vector: str = "auto",
             options: Mapping[str, Mapping[str, Any]] | None = None,
             presets: Mapping[str, str] | None = None,
             thresholds: Sequence[float] | None = None, epsilon: float = DEFAULT_EPSILON,
@@ -152,7 +152,7 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
         spec = prepare_run(a, env, train_steps, seed, per_decider[a], presets.get(a),
                            folder / "runs" / a / f"seed{seed}", eval_every=eval_every,
                            eval_episodes=eval_episodes, progress=progress and not parallel,
-                           envs=envs, device=device)
+                           envs=envs, device=device, vector=vector)
         jobs += [TrainJob(a, replace(spec, seed=s, run_dir=folder / "runs" / a / f"seed{s}"),
                           episodes, seed, epsilon, eval_envs) for s in train_seeds]
     world = make_env(env)

@@ -7,7 +7,7 @@ import math
 import sys
 import textwrap
 
-from safedrl.cli.common import count, overrides
+from safedrl.cli.common import add_training_options, count, overrides
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -19,14 +19,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     t.add_argument("env", help="an alias (see `safedrl list`) or any gymnasium id")
     t.add_argument("--steps", type=count, required=True, help="env steps budget")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--envs", type=count, default=1, metavar="N",
-                   help="envs stepped together, one subprocess each when N > 1 (default 1); "
-                   "--steps counts env steps summed over them; env i is seeded seed+i")
+    add_training_options(t, "--steps")
     t.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override an agent config field (repeatable)")
-    t.add_argument("--device", default="cpu",
-                   help="where the agent's networks and updates run: cpu (default, one torch thread), "
-                   "cuda, cuda:N or auto (cuda where there is one)")
     t.add_argument("--preset", help="a named preset of the agent's config, applied before --set")
     t.add_argument("--out", help="run folder (default runs/<env>/<agent>/<run-id>)")
     t.add_argument("--eval-every", type=count, help="env steps between evaluations "
@@ -98,7 +93,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                        args.preset, args.out, eval_every=args.eval_every,
                        eval_episodes=args.eval_episodes, progress=not args.quiet,
                        tensorboard=not args.no_tensorboard, envs=args.envs,
-                       device=args.device)
+                       device=args.device, vector=args.vector)
     result = train(spec)
     final = result.summary["final_eval"] or {}
     conv = result.summary["interactions_to_convergence"]

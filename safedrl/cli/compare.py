@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from safedrl.cli.common import count, float_list
+from safedrl.cli.common import add_training_options, count, float_list
 from safedrl.errors import UsageError
 
 
@@ -36,12 +36,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--seeds", type=int, default=1, metavar="K",
                    help="training seeds per agent: seed, seed+1, …, seed+K-1 (default 1); "
                    "violations are summed over them, and the bound is the worst seed's")
-    c.add_argument("--envs", type=count, default=1, metavar="N",
-                   help="envs each training run steps together, one subprocess each when "
-                   "N > 1 (default 1); --train-steps counts env steps summed over them")
-    c.add_argument("--device", default="cpu",
-                   help="where the agent's networks and updates run: cpu (default, one torch thread), "
-                   "cuda, cuda:N or auto (cuda where there is one)")
+    add_training_options(c, "--train-steps")
     c.add_argument("--eval-envs", type=count, metavar="N",
                    help="processes each certification's episodes are spread over (default "
                    "--envs); the episodes and their results are the same")
@@ -93,6 +88,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     result = compare(args.env, tokens, episodes=args.episodes, seed=args.seed,
                      train_steps=args.train_steps, seeds=args.seeds, workers=args.workers,
                      envs=args.envs, eval_envs=args.eval_envs, device=args.device,
+                     vector=args.vector,
                      options=options, presets=presets, thresholds=args.thresholds or None,
                      epsilon=args.epsilon, eval_every=args.eval_every,
                      eval_episodes=args.eval_episodes, out=args.out, progress=not args.quiet)

@@ -210,7 +210,8 @@ def table1_rows(report: SurveyReport) -> Iterator[dict[str, Any]]:
             row: dict[str, Any] = {
                 "agent": agent, "env": env, "status": c.status,
                 "threshold": fmt_number(c.threshold), "seeds": c.n, "reached": c.reached,
-                "diverged": c.diverged, "budget_min": min(c.budgets), "budget_max": max(c.budgets), "excluded": gone}
+                "diverged": c.diverged, "budget_min": min(c.budgets),
+                "budget_max": max(c.budgets), "excluded": gone}
             if c.threshold is not None:
                 row["per_seed"] = ";".join(f"seed{s}={fmt_number(v)}"
                                            for s, v in zip(c.seeds, c.values, strict=True))
