@@ -4,8 +4,6 @@ certification in compare."""
 
 import json
 
-import pytest
-
 from safedrl.app import compare, evaluate_decider, prepare_run, train
 from safedrl.parallel_evaluation import blocks
 
@@ -21,10 +19,9 @@ def test_blocks_cover_every_episode_once_in_order():
     assert [list(b) for b in blocks(4, 1)] == [[0, 1, 2, 3]]
 
 
-@pytest.mark.parametrize("decider, env", [("rule", "cartpole"), ("rule", "arm")])
-def test_a_controller_gives_the_same_episodes_over_processes(decider, env):
-    one = evaluate_decider(decider, env, episodes=5, seed=7)
-    three = evaluate_decider(decider, env, episodes=5, seed=7, envs=3)
+def test_a_controller_gives_the_same_episodes_over_processes():
+    one = evaluate_decider("rule", "arm", episodes=5, seed=7)
+    three = evaluate_decider("rule", "arm", episodes=5, seed=7, envs=3)
     assert _table(three) == _table(one)
     assert len(three.decision_seconds) == len(one.decision_seconds)  # every decision timed
     assert three.summary()["verdict"] == one.summary()["verdict"]

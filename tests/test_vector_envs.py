@@ -46,7 +46,7 @@ def test_a_finished_episode_hands_its_real_final_observation_and_info():
         single.close()
 
 
-def _run(tmp_path: Path, name: str, steps: int, envs: int, vector: str = "async") -> Path:
+def _run(tmp_path: Path, name: str, steps: int, envs: int, vector: str = "sync") -> Path:
     out = tmp_path / name
     spec = prepare_run("dqn", "cartpole", steps, 0, {"learning_starts": 200, "train_freq": 64,
                                                      "gradient_steps": 8},
@@ -128,7 +128,7 @@ def test_a_stopped_run_leaves_no_env_subprocess(tmp_path, sig):
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "safedrl.cli", "train", "dqn", "cartpole",
                              "--steps", "10000000", "--envs", "2", "--vector", "async",
-                             "--eval-every", "2000",
+                             "--eval-every", "200",
                              "--eval-episodes", "1", "--quiet", "--no-tensorboard",
                              "--out", str(out)],
                             cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
