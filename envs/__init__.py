@@ -1,8 +1,8 @@
 """The worlds, registered with gymnasium under ``safedrl/…``, and their short aliases.
 
-Every env here reports the cost fields of docs/design.md in ``info``: ``cost``, ``danger``, ``margin``.
-:func:`make_env` takes an alias or any gymnasium id; a third-party env without a danger set is
-wrapped in :class:`safedrl.safety.CostWrapper`, so it reports zero cost and infinite margin.
+Every env here reports the cost fields of docs/design.md in ``info``: ``cost``, ``danger``,
+``margin``. :func:`make_env` takes an alias or any gymnasium id; a third-party env without a danger
+set is wrapped in :class:`safedrl.safety.CostWrapper`, so it reports zero cost and infinite margin.
 """
 
 from __future__ import annotations

@@ -9,10 +9,11 @@ blocks are put back in episode order. A decider that acts deterministically (gre
 controllers) gives the same per-episode results as :func:`safedrl.evaluation.evaluate` in one
 process: ``tests/test_parallel_evaluation.py`` checks the episode table.
 
-The decider's diagnostics that add up (``summed_diagnostics``) are summed over the processes;
-of the others, those every process reports alike (a setting: the solver, the horizon) are
-kept, and those that differ (a solver's time percentiles, which describe one process's share)
-are left out, as :func:`safedrl.comparison.comparison_row` does over seeds. Decision times are those of every decision, measured in the workers.
+The decider's diagnostics that add up (``summed_diagnostics``) are summed over the processes; of the
+others, those every process reports alike (a setting: the solver, the horizon) are kept, and those
+that differ (a solver's time percentiles, which describe one process's share) are left out, as
+:func:`safedrl.comparison.comparison_row` does over seeds. Decision times are those of every
+decision, measured in the workers.
 """
 
 from __future__ import annotations

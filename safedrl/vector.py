@@ -1,13 +1,13 @@
 """Several copies of a run's env stepped together, as gymnasium vector envs.
 
 One env runs in this process (``SyncVectorEnv``). Several run one subprocess each
-(``AsyncVectorEnv``) when a step is slow enough for the cores to share the work (highway-env:
-tens of milliseconds), and in this process too when it is not (CartPole, the PyBullet drone: a
-step costs less than passing it through a pipe): ``mode="auto"`` times a few steps of the
-run's probe env to choose (:func:`choose_mode`). Sync or async, the envs, their seeds and the
-order of their transitions are the same, so the choice changes the speed, not the numbers. Either way the autoreset mode is gymnasium's
-``SAME_STEP``: an env that ends an episode is reset inside the same ``step``, its real final
-observation and the final step's ``info`` arrive in ``info["final_obs"]`` and
+(``AsyncVectorEnv``) when a step is slow enough for the cores to share the work (highway-env: tens
+of milliseconds), and in this process too when it is not (CartPole, the PyBullet drone: a step costs
+less than passing it through a pipe): ``mode="auto"`` times a few steps of the run's probe env to
+choose (:func:`choose_mode`). Sync or async, the envs, their seeds and the order of their
+transitions are the same, so the choice changes the speed, not the numbers. Either way the autoreset
+mode is gymnasium's ``SAME_STEP``: an env that ends an episode is reset inside the same ``step``,
+its real final observation and the final step's ``info`` arrive in ``info["final_obs"]`` and
 ``info["final_info"]``. :func:`transitions` unpacks a step into one transition per env, so that no
 transition crosses an episode boundary and a truncated episode bootstraps from its real last
 observation.

@@ -25,15 +25,16 @@ STUDY_DIR = Path(__file__).parent
 STUDIES: dict[str, Path] = {p.stem: p for p in sorted(STUDY_DIR.glob("*.toml"))}
 
 _EXPORTS = {
-    "find_study": "studies.definition", "load_study": "studies.definition", "study_name": "studies.definition",
+    "find_study": "studies.definition", "load_study": "studies.definition",
+    "study_name": "studies.definition",
     "run_study": "studies.runner",
     "best_safe_trial": "studies.presentation", "trial_rows": "studies.presentation",
     "DEFAULT_STORAGE": "studies.storage", "artifact_dir": "studies.storage",
     "open_storage": "studies.storage",
 }
 
-__all__ = ["DEFAULT_STORAGE", "STUDIES", "STUDY_DIR", "artifact_dir", "best_safe_trial", "find_study",
-           "load_study", "open_storage", "run_study", "study_name", "trial_rows"]
+__all__ = ["DEFAULT_STORAGE", "STUDIES", "STUDY_DIR", "artifact_dir", "best_safe_trial",
+           "find_study", "load_study", "open_storage", "run_study", "study_name", "trial_rows"]
 
 
 def __getattr__(name: str) -> Any:

@@ -51,7 +51,8 @@ from safedrl.training import (
 SAMPLERS = ("grid", "tpe", "random")
 PRUNERS = ("none", "median", "hyperband")
 
-STUDY_KEYS = {"agent", "env", "steps", "seeds", "envs", "vector", "device", "sampler", "pruner", "trials", "epsilon",
+STUDY_KEYS = {"agent", "env", "steps", "seeds", "envs", "vector", "device", "sampler", "pruner",
+              "trials", "epsilon",
               "eval_episodes", "eval_every", "certify_episodes", "description"}
 
 

@@ -96,8 +96,9 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
             out: str | Path | None = None, progress: bool = True,
             log: Log = _stderr) -> Comparison:
     """Train the agents among ``deciders`` (``train_steps`` each, seeds ``seed … seed+seeds-1``,
-    in up to ``workers`` processes, each stepping ``envs`` envs), evaluate every decider on ``episodes`` episodes (episode i
-    reset with ``seed + i``), and write compare.csv/.md/.json/.png and curves.png to ``out``.
+    in up to ``workers`` processes, each stepping ``envs`` envs), evaluate every decider on
+    ``episodes`` episodes (episode i reset with ``seed + i``), and write compare.csv/.md/.json/.png
+    and curves.png to ``out``.
 
     Every certification's episodes are spread over ``eval_envs`` processes (default
     ``envs``), the same episodes either way.

@@ -1,10 +1,10 @@
 """The ``safedrl`` command line: list, train, eval, compare, report, study, dashboard.
 
 This package is the leaf of the layers (docs/design.md): it parses, calls one function of
-``safedrl.app`` or ``studies``, and prints; nothing imports it. Each command module adds its parser with ``add_parsers`` and
-sets ``func``. Bad input ends with one line on stderr and exit status 2; so does a standard
-output that cannot be written (a full disk, /dev/full), while a reader that left early
-(``safedrl list | head``) is no error. A disk that fills up while writing ends with one line
+``safedrl.app`` or ``studies``, and prints; nothing imports it. Each command module adds its parser
+with ``add_parsers`` and sets ``func``. Bad input ends with one line on stderr and exit status 2; so
+does a standard output that cannot be written (a full disk, /dev/full), while a reader that left
+early (``safedrl list | head``) is no error. A disk that fills up while writing ends with one line
 and exit status 1.
 """
 

@@ -131,7 +131,7 @@ def plot_seed_curves(bands: Mapping[str, Mapping[str, Sequence[Sequence[float]]]
     ax_c.axhline(epsilon, color="black", lw=0.8, ls="--")
     ax_c.annotate(f"ε = {epsilon:g}", (1.0, epsilon), xycoords=("axes fraction", "data"),
                   xytext=(-3, 3), textcoords="offset points", ha="right", fontsize=8)
-    ax_c.set_ylabel("P(violation) bound\n(line: worst seed)")
+    ax_c.set_ylabel("P(violation) bound" + ("\n(line: worst seed)" if subtitle else ""))
     ax_c.set_xlabel("env steps")
     ax_c.set_ylim(0, 1.05)
     ax_c.grid(alpha=0.3)

@@ -18,17 +18,17 @@ def comparison_row(outcomes: Sequence[SeedOutcome], epsilon: float,
                    thresholds: Sequence[float] = ()) -> dict[str, Any]:
     """One decider's row of the comparison from its evaluations (one per training seed).
 
-    Every field of :meth:`EvalResult.summary` is kept, pooled over the evaluated seeds:
-    ``episodes`` is the number per seed, ``episodes_total`` = episodes × seeds is the n of
-    violations k/n; the bound is the largest per-seed bound. A seed whose training did not finish (it diverged) has no
+    Every field of :meth:`EvalResult.summary` is kept, pooled over the evaluated seeds: ``episodes``
+    is the number per seed, ``episodes_total`` = episodes × seeds is the n of violations k/n; the
+    bound is the largest per-seed bound. A seed whose training did not finish (it diverged) has no
     evaluation: it is listed in ``seeds_failed`` and left out of the pooled evaluation, while its
-    interactions to convergence are read from the evaluations it made before it stopped (none:
-    not reached). ValueError when no seed is left to pool. ``shield_interventions`` is None
-    where no shield applies. The decider's diagnostics are kept whole for a single evaluation;
-    over seeds, those it declares summed (``safedrl.decider.Decider``) add up, and the row's
-    ``diagnostic_columns`` are the ones it asks the table to show.
-    ``interactions`` maps each threshold to the median over seeds (None: not reached), with
-    ``interactions_reached`` seeds out of ``seeds`` and the per-seed values beside them.
+    interactions to convergence are read from the evaluations it made before it stopped (none: not
+    reached). ValueError when no seed is left to pool. ``shield_interventions`` is None where no
+    shield applies. The decider's diagnostics are kept whole for a single evaluation; over seeds,
+    those it declares summed (``safedrl.decider.Decider``) add up, and the row's
+    ``diagnostic_columns`` are the ones it asks the table to show. ``interactions`` maps each
+    threshold to the median over seeds (None: not reached), with ``interactions_reached`` seeds out
+    of ``seeds`` and the per-seed values beside them.
     """
     if not outcomes:
         raise ValueError("comparison_row needs at least one outcome")
