@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from abc import ABC, abstractmethod
 from array import array
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
@@ -81,7 +82,7 @@ class Bounds:
     path_high: np.ndarray
 
 
-class MultipleShootingMPC:
+class MultipleShootingMPC(ABC):
     """A multiple-shooting MPC with a warm start, a solve record and a fallback chain.
 
     A subclass sets ``envs`` and ``Options`` and implements
@@ -135,11 +136,11 @@ class MultipleShootingMPC:
 
     # --- to be given by the controller --------------------------------------------------------
 
-    def _build(self, env: gym.Env) -> Transcription:
-        raise NotImplementedError
+    @abstractmethod
+    def _build(self, env: gym.Env) -> Transcription: ...
 
-    def _plan_from(self, obs: Any) -> tuple[np.ndarray | None, list[str]]:
-        raise NotImplementedError
+    @abstractmethod
+    def _plan_from(self, obs: Any) -> tuple[np.ndarray | None, list[str]]: ...
 
     # --- the NLP, built once ----------------------------------------------------------------
 
@@ -290,9 +291,11 @@ class MultipleShootingMPC:
 
     def _start_default_spell(self) -> None:
         """Called when the default takes over after a plan; the default keeps its state."""
+        return None  # an optional hook: the drone's default needs nothing
 
     def _after_fallback(self, obs: Any, action: np.ndarray) -> None:
         """Called after a fallback played ``action``, to prepare the next solve's start."""
+        return None  # an optional hook
 
     # --- report ---------------------------------------------------------------------------
 

@@ -19,7 +19,6 @@ decision, measured in the workers.
 from __future__ import annotations
 
 import multiprocessing
-from array import array
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
@@ -27,9 +26,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from safedrl.decider import Decider, diagnostic_columns, summed_diagnostics
-from safedrl.evaluation import EvalResult, evaluate, run_episode
-from safedrl.safety import EpisodeStats
+from safedrl.decider import Decider
+from safedrl.evaluation import EvalResult, evaluate
 from safedrl.seeding import seed_everything, single_thread_torch
 
 # A picklable function that builds, in the process that calls it, a decider and its env.
@@ -48,22 +46,15 @@ def blocks(episodes: int, processes: int) -> list[range]:
     return out
 
 
-def _play(build: DeciderOnEnv, seed: int, indices: range
-          ) -> tuple[list[EpisodeStats], np.ndarray, dict[str, Any], tuple[str, ...],
-                     dict[str, str]]:
-    """A worker's share: the episodes ``indices`` (reset with ``seed + i``)."""
+def _play(build: DeciderOnEnv, seed: int, indices: range) -> EvalResult:
+    """A worker's share: the episodes ``indices``, reset with ``seed + i`` (contiguous)."""
     single_thread_torch()
     decider, env = build()
     try:
         seed_everything(seed)  # as the one-process evaluation does before its first episode
-        times: array = array("d")
-        stats = [run_episode(env, decider, seed + i, times) for i in indices]
+        return evaluate(decider, env, len(indices), seed + indices.start)
     finally:
         env.close()
-    diagnostics = getattr(decider, "diagnostics", None)
-    extra = dict(diagnostics()) if callable(diagnostics) else {}
-    return (stats, np.frombuffer(times, dtype=np.float64).copy(), extra,
-            summed_diagnostics(decider), diagnostic_columns(decider))
 
 
 def evaluate_in_processes(build: DeciderOnEnv, episodes: int, seed: int, processes: int,
@@ -84,15 +75,15 @@ def evaluate_in_processes(build: DeciderOnEnv, episodes: int, seed: int, process
     # Spawned, not forked: a forked child inherits torch's thread pools and locks.
     with ProcessPoolExecutor(len(parts), mp_context=multiprocessing.get_context("spawn")) as pool:
         results = list(pool.map(_play, [build] * len(parts), [seed] * len(parts), parts))
-    stats = [s for part, *_ in results for s in part]
-    times = np.concatenate([t for _, t, *_ in results])
-    summed = results[0][3]
+    stats = [ep for r in results for ep in r.episodes]
+    times = np.concatenate([r.decision_seconds for r in results])
+    summed = results[0].summed_diagnostics
     extra: dict[str, Any] = {}
-    for key, first in results[0][2].items():
-        values = [r[2].get(key) for r in results]
+    for key, first in results[0].extra.items():
+        values = [r.extra.get(key) for r in results]
         if key in summed and all(isinstance(v, int) for v in values):
             extra[key] = sum(values)
         elif all(v == first for v in values):  # a setting (the solver, the horizon): all agree
             extra[key] = first
     return EvalResult(name, env_name or "env", seed, stats, times, extra, summed,
-                      results[0][4])
+                      results[0].diagnostic_columns)
