@@ -90,7 +90,8 @@ PARALLEL = 1e-6  # |sin| of the angle under which a lane counts as parallel to t
 
 
 class HighwayMPCController(MultipleShootingMPC):
-    envs = ("safedrl/HighwayContinuous-v0", "safedrl/MergeContinuous-v0")
+    envs = ("safedrl/HighwayContinuous-v0", "safedrl/HighwayBatchedContinuous-v0",
+            "safedrl/MergeContinuous-v0")
 
     @dataclass(frozen=True, kw_only=True)
     class Options(MPCOptions):

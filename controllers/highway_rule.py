@@ -111,7 +111,8 @@ def _to_unit(value: float, lo: float, hi: float) -> float:
 
 class HighwayRuleController:
     kind = "rule"
-    envs = ("safedrl/Highway-v0", "safedrl/HighwayContinuous-v0", "safedrl/Merge-v0",
+    envs = ("safedrl/Highway-v0", "safedrl/HighwayContinuous-v0", "safedrl/HighwayBatched-v0",
+            "safedrl/HighwayBatchedContinuous-v0", "safedrl/Merge-v0",
             "safedrl/MergeContinuous-v0", "safedrl/Intersection-v0",
             "safedrl/IntersectionContinuous-v0", "safedrl/Roundabout-v0",
             "safedrl/RoundaboutContinuous-v0")

@@ -40,6 +40,15 @@ ENVS: dict[str, tuple[str, str, dict[str, Any]]] = {
     "roundabout-continuous": ("safedrl/RoundaboutContinuous-v0",
                               "envs.highway:SafeRoundaboutContinuousEnv",
                               {"reward_threshold": 44.0}),
+    # The highway world as arrays over K envs (envs/batched_highway): same scenario, same
+    # thresholds; `--envs K` makes one engine of K envs through its vector entry point.
+    "highway-batched": ("safedrl/HighwayBatched-v0", "envs.batched_highway.envs:make_discrete",
+                        {"reward_threshold": 20.0,
+                         "vector_entry_point": "envs.batched_highway.envs:make_discrete_vector"}),
+    "highway-batched-continuous": (
+        "safedrl/HighwayBatchedContinuous-v0", "envs.batched_highway.envs:make_continuous",
+        {"reward_threshold": 105.0,
+         "vector_entry_point": "envs.batched_highway.envs:make_continuous_vector"}),
 }
 
 OWN_IDS = {env_id for env_id, _, _ in ENVS.values()}

@@ -137,9 +137,11 @@ def check_episodes(episodes: int, flag: str = "--episodes") -> None:
         raise UsageError(f"{flag} must lie in [1, {MAX_EPISODES:,}], got {episodes:,}")
 
 
-def check_envs(envs: int, flag: str = "--envs") -> None:
-    if not 1 <= envs <= MAX_ENVS:
-        raise UsageError(f"{flag} must be a number of envs in [1, {MAX_ENVS}], got {envs}")
+def check_envs(envs: int, flag: str = "--envs", limit: int = MAX_ENVS) -> None:
+    """A run's env count (up to a batched env's size), or with ``limit=MAX_SUBPROCESSES``
+    the processes an evaluation is spread over."""
+    if not 1 <= envs <= limit:
+        raise UsageError(f"{flag} must be a number of envs in [1, {limit}], got {envs}")
 
 
 def check_device(device: str) -> None:
@@ -239,7 +241,14 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
         if shield and not problem:
             backup_maker(shield, env_id, probe.unwrapped)  # a UsageError if there is none
         if not problem:
-            vector = choose_mode(vector, envs, probe)
+            try:
+                vector = choose_mode(vector, envs, probe)
+            except ValueError as exc:
+                problem = str(exc)
+            if vector == "native" and shield:
+                # The shield wraps one env and its controller; a native vector env is many.
+                problem = (f"shield={shield!r} runs one backup controller per env and cannot "
+                           f"wrap a batched vector env: use --vector sync, or no shield")
     finally:
         probe.close()
     if problem:
@@ -362,7 +371,7 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
         "kernels": kernel_record()}, indent=2) + "\n")
 
     # The run's envs (one by default) step together; evaluation has an env of its own.
-    env = make_vector_env(spec.make_env, spec.envs, spec.vector)
+    env = make_vector_env(spec.make_env, spec.envs, spec.vector, spec.env_id)
     eval_env = spec.make_env()
     agent = AGENTS[spec.agent](env.single_observation_space, env.single_action_space,
                                spec.config, spec.seed, device=spec.device)

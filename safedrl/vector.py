@@ -12,6 +12,11 @@ its real final observation and the final step's ``info`` arrive in ``info["final
 transition crosses an episode boundary and a truncated episode bootstraps from its real last
 observation.
 
+An env registered with a ``vector_entry_point`` (the batched highway) is a vector env of its own:
+``mode="native"`` (what ``auto`` picks for it) makes one such env of ``n`` with
+``gymnasium.make_vec``, which steps all ``n`` at once in this process. Its autoreset must be
+``SAME_STEP`` too.
+
 The subprocesses are spawned, not forked (a forked child inherits torch's thread pools and
 locks in whatever state they were in), and each builds its env with the run's env maker.
 """
@@ -28,8 +33,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
 
-MAX_ENVS = 256  # envs of one run: more subprocesses than any machine here has cores for
-MODES = ("auto", "sync", "async")
+MAX_ENVS = 4096  # envs of one run: a batched env's own limit (subprocess envs: MAX_SUBPROCESSES)
+MAX_SUBPROCESSES = 256  # more subprocesses than any machine here has cores for
+MODES = ("auto", "sync", "async", "native")
 # A step slower than this goes to a subprocess: a pipe round trip with its pickled info costs
 # a fraction of a millisecond, and on few cores the envs share them with the learner.
 SUBPROCESS_STEP_S = 0.005
@@ -49,14 +55,34 @@ def step_seconds(env: gym.Env, steps: int = 10) -> float:
     return float(np.median(times))
 
 
+def native_vector(env_id: str | None) -> bool:
+    """Whether gymnasium's registry gives ``env_id`` a vector entry point of its own."""
+    if env_id is None or env_id not in gym.registry:
+        return False
+    return gym.spec(env_id).vector_entry_point is not None
+
+
 def choose_mode(mode: str, n: int, probe: gym.Env) -> str:
-    """"sync" or "async" for ``n`` envs like ``probe``; ``auto`` times ``probe``'s steps."""
+    """"sync", "async" or "native" for ``n`` envs like ``probe``: ``auto`` takes the env's own
+    vector env where it has one, else times ``probe``'s steps."""
     if mode not in MODES:
         raise ValueError(f"vector mode must be one of {', '.join(MODES)}, got {mode!r}")
+    env_id = probe.spec.id if probe.spec else None
+    if mode == "native" and not native_vector(env_id):
+        raise ValueError(f"--vector native needs an env with a vector entry point of its own "
+                         f"(such as highway-batched); {env_id or 'this env'} has none")
+    if mode == "auto" and native_vector(env_id):
+        return "native"
+    if mode == "native":
+        return mode
+    if mode == "async" and n > MAX_SUBPROCESSES:
+        raise ValueError(f"at most {MAX_SUBPROCESSES} envs run in subprocesses, got {n}")
     if n == 1:
         return "sync"
     if mode != "auto":
         return mode
+    if n > MAX_SUBPROCESSES:
+        return "sync"
     return "async" if step_seconds(probe) > SUBPROCESS_STEP_S else "sync"
 
 
@@ -74,12 +100,20 @@ class _InSubprocess:
         return self.make_one()
 
 
-def make_vector_env(make_one: Callable[[], gym.Env], n: int, mode: str = "async"
-                    ) -> VectorEnv:
+def make_vector_env(make_one: Callable[[], gym.Env], n: int, mode: str = "async",
+                    env_id: str | None = None) -> VectorEnv:
     """``n`` copies of ``make_one()``: in this process for one or with ``mode="sync"``, a
-    subprocess each otherwise."""
+    subprocess each with ``"async"``; with ``"native"``, env ``env_id``'s own vector env."""
     if n < 1:
         raise ValueError(f"a vector env needs at least one env, got {n}")
+    if mode == "native":
+        if not native_vector(env_id):
+            raise ValueError(f"{env_id!r} has no vector entry point")
+        env = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
+        if env.metadata.get("autoreset_mode") != AutoresetMode.SAME_STEP:
+            raise ValueError(f"{env_id}'s vector env must reset in the same step "
+                             "(gymnasium's AutoresetMode.SAME_STEP)")
+        return env
     if n == 1 or mode == "sync":
         return SyncVectorEnv([make_one] * n, autoreset_mode=AutoresetMode.SAME_STEP)
     return AsyncVectorEnv([_InSubprocess(make_one)] * n, autoreset_mode=AutoresetMode.SAME_STEP,
@@ -136,5 +170,5 @@ def close_quietly(env: gym.Env | VectorEnv) -> None:
         env.close()
 
 
-__all__ = ["MAX_ENVS", "MODES", "Transition", "choose_mode", "close_quietly", "make_vector_env",
-           "step_seconds", "transitions"]
+__all__ = ["MAX_ENVS", "MAX_SUBPROCESSES", "MODES", "Transition", "choose_mode",
+           "close_quietly", "make_vector_env", "native_vector", "step_seconds", "transitions"]

@@ -89,9 +89,9 @@ def test_envs_in_this_process_or_in_subprocesses_give_the_same_numbers(tmp_path)
 
 
 @pytest.mark.parametrize("value, message", [
-    ("0", "--envs must be a number of envs in [1, 256], got 0"),
-    ("-1", "--envs must be a number of envs in [1, 256], got -1"),
-    ("300", "--envs must be a number of envs in [1, 256], got 300"),
+    ("0", "--envs must be a number of envs in [1, 4096], got 0"),
+    ("-1", "--envs must be a number of envs in [1, 4096], got -1"),
+    ("5000", "--envs must be a number of envs in [1, 4096], got 5000"),
     ("abc", "argument --envs: expected a whole number, got 'abc'"),
 ])
 def test_bad_envs_is_one_line_and_writes_nothing(capsys, tmp_path, value, message):
@@ -107,6 +107,17 @@ def test_bad_envs_is_one_line_and_writes_nothing(capsys, tmp_path, value, messag
     assert code == 2
     assert err.count("\n") == 1 and message in err
     assert not out.exists()
+
+
+def test_more_subprocesses_than_allowed_is_one_line(capsys, tmp_path):
+    from safedrl.cli import main
+
+    out = tmp_path / "run"
+    code = main(["train", "dqn", "cartpole", "--steps", "100", "--envs", "300", "--vector",
+                 "async", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert "at most 256 envs run in subprocesses" in err and not out.exists()
 
 
 def _children(pid: int) -> list[int]:

@@ -47,6 +47,7 @@ from safedrl.training import (
     check_seed,
     check_workers,
 )
+from safedrl.vector import MAX_SUBPROCESSES
 
 Log = Callable[[str], None]
 
@@ -118,7 +119,7 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
     check_workers(workers)
     check_envs(envs)
     eval_envs = envs if eval_envs is None else eval_envs
-    check_envs(eval_envs, "--eval-envs")
+    check_envs(eval_envs, "--eval-envs", limit=MAX_SUBPROCESSES)
     check_seed(seed)
     check_seed(seed + seeds - 1, "--seed + --seeds - 1 (the last training seed)")
     check_epsilon(epsilon)

@@ -11,6 +11,7 @@ from safedrl.evaluation import EvalResult, evaluate
 from safedrl.parallel_evaluation import evaluate_in_processes
 from safedrl.seeding import seed_everything, single_thread_torch
 from safedrl.training import check_envs, check_episodes, check_seed
+from safedrl.vector import MAX_SUBPROCESSES
 
 
 def evaluate_decider(decider: str, env: str, episodes: int = 100, seed: int = 0,
@@ -21,7 +22,7 @@ def evaluate_decider(decider: str, env: str, episodes: int = 100, seed: int = 0,
     ``summary(ε)`` is the row ``safedrl eval`` prints."""
     check_episodes(episodes)
     check_seed(seed)
-    check_envs(envs)
+    check_envs(envs, limit=MAX_SUBPROCESSES)
     single_thread_torch()
     seed_everything(seed)
     world = make_env(env)

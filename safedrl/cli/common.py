@@ -56,11 +56,12 @@ def add_training_options(parser: argparse.ArgumentParser, budget_flag: str) -> N
     parser.add_argument("--envs", type=count, default=1, metavar="N",
                         help=f"envs each run steps together (default 1); {budget_flag} counts "
                         "env steps summed over them; env i is seeded seed+i")
-    parser.add_argument("--vector", default="auto", choices=("auto", "sync", "async"),
-                        help="with --envs N > 1: step the envs in this process (sync) or one "
-                        "subprocess each (async); auto (default) times a few steps and sends "
-                        "envs slower than 5 ms a step to subprocesses. The numbers are the same "
-                        "either way")
+    parser.add_argument("--vector", default="auto", choices=("auto", "sync", "async", "native"),
+                        help="with --envs N > 1: step the envs in this process (sync), one "
+                        "subprocess each (async), or as the env's own batched vector env "
+                        "(native: highway-batched); auto (default) takes native where the env "
+                        "has it, else times a few steps and sends envs slower than 5 ms a step "
+                        "to subprocesses. sync and async give the same numbers")
     parser.add_argument("--device", default="cpu",
                         help="where the agent's networks and updates run: cpu (default, one "
                         "torch thread), cuda, cuda:N or auto (cuda where there is one)")
