@@ -99,6 +99,11 @@ class Neighbours:
         """(front, rear) of every car on the per-car ``lane`` (K, M), which must be valid."""
         return self._front[lane, self._k, self._m], self._rear[lane, self._k, self._m]
 
+    def at(self, lane: np.ndarray, ks: np.ndarray, ms: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray]:
+        """(front, rear) of cars (ks, ms) on ``lane``, one per car."""
+        return self._front[lane, ks, ms], self._rear[lane, ks, ms]
+
 
 class Kinematics:
     """What IDM reads of every car, stacked once per simulation step so that reading another
@@ -111,12 +116,19 @@ class Kinematics:
         self.rows = np.arange(t.k)[:, None]
         self.table = np.stack([t.x, t.speed, np.clip(t.target_speed, 0, sc.SPEED_LIMIT),
                                np.cos(t.heading), np.sin(t.heading)], axis=-1)
+        self.own = self.table
+
+    def subset(self, ks: np.ndarray, ms: np.ndarray) -> Kinematics:
+        """The same table, asked about cars (ks, ms) only: indices are then 1-D, one per car."""
+        sub = object.__new__(Kinematics)
+        sub.rows, sub.table, sub.own = ks, self.table, self.table[ks, ms]
+        return sub
 
     def of(self, index: np.ndarray | None) -> np.ndarray:
-        """(K, Q, 5): the columns of cars ``index`` (-1 reads car 0, to be masked; None:
-        every car itself)."""
+        """The columns of cars ``index`` (-1 reads car 0, to be masked; None: the asking cars
+        themselves)."""
         if index is None:
-            return self.table
+            return self.own
         return self.table[self.rows, np.maximum(index, 0)]
 
 
@@ -159,11 +171,11 @@ def steering_control(t: Traffic, target_lane: np.ndarray) -> np.ndarray:
     return np.clip(steering, -sc.MAX_STEERING, sc.MAX_STEERING)
 
 
-def reachable(t: Traffic, lane: np.ndarray) -> np.ndarray:
+def reachable(x: np.ndarray, y: np.ndarray, lane: np.ndarray) -> np.ndarray:
     """``AbstractLane.is_reachable_from``: within two lane widths, and along the lane."""
-    lateral = t.y - sc.LANE_WIDTH * lane
+    lateral = y - sc.LANE_WIDTH * lane
     return ((np.abs(lateral) <= 2 * sc.LANE_WIDTH)
-            & (t.x >= 0) & (t.x < sc.LANE_LENGTH + sc.VEHICLE_LENGTH))
+            & (x >= 0) & (x < sc.LANE_LENGTH + sc.VEHICLE_LENGTH))
 
 
 def ego_meta_action(t: Traffic, actions: np.ndarray, lanes: int, rows: np.ndarray) -> None:
@@ -208,25 +220,31 @@ def act(t: Traffic, lanes: int, continuous: bool) -> None:
     decided = pre_target.copy()
     own_a = idm(kin, t.delta, me, front_own)  # IDM behind the own lane's leader
     if deciding.any():
-        moving = np.abs(t.speed) >= 1
-        self_a = own_a
-        old_follower_a = idm(kin, t.delta, rear_own, me)
-        old_follower_pred_a = idm(kin, t.delta, rear_own, front_own)
+        # Only the deciding cars (about one in five each step) are asked, as 1-D arrays.
+        ks, ms = np.nonzero(deciding)
+        sub = kin.subset(ks, ms)
+        delta = t.delta[ks, ms]
+        x, y, lane_now = t.x[ks, ms], t.y[ks, ms], t.lane[ks, ms]
+        moving = np.abs(t.speed[ks, ms]) >= 1
+        own_front, own_rear = front_own[ks, ms], rear_own[ks, ms]
+        self_a = own_a[ks, ms]
+        old_follower_a = idm(sub, delta, own_rear, me)
+        old_follower_pred_a = idm(sub, delta, own_rear, own_front)
         for side in (-1, 1):  # highway-env's side_lanes: the left one first, then the right
-            lane = t.lane + side
+            lane = lane_now + side
             valid = (lane >= 0) & (lane < lanes)
             lane_c = np.clip(lane, 0, lanes - 1)
-            new_front, new_rear = nb.on(lane_c)
-            new_follower_a = idm(kin, t.delta, new_rear, new_front)
-            new_follower_pred_a = idm(kin, t.delta, new_rear, me)
-            self_pred_a = idm(kin, t.delta, me, new_front)
+            new_front, new_rear = nb.at(lane_c, ks, ms)
+            new_follower_a = idm(sub, delta, new_rear, new_front)
+            new_follower_pred_a = idm(sub, delta, new_rear, me)
+            self_pred_a = idm(sub, delta, me, new_front)
             jerk = (self_pred_a - self_a + sc.POLITENESS
                     * (new_follower_pred_a - new_follower_a + old_follower_pred_a
                        - old_follower_a))
-            ok = (deciding & valid & reachable(t, lane_c) & moving
+            ok = (valid & reachable(x, y, lane_c) & moving
                   & ~(new_follower_pred_a < -sc.LANE_CHANGE_MAX_BRAKING_IMPOSED)
                   & ~(jerk < sc.LANE_CHANGE_MIN_ACC_GAIN))
-            decided = np.where(ok, lane_c, decided)
+            decided[ks[ok], ms[ok]] = lane_c[ok]
 
     final = decided
     if changing.any():
@@ -312,21 +330,22 @@ def collide_ego(t: Traffic, dt: float) -> None:
     near = np.sqrt(dx * dx + dy * dy) <= sc.DIAGONAL + t.speed[:, :1] * dt
     if not near.any():
         return
-    ks, js = np.nonzero(near)
+    ks, js = np.nonzero(near)  # (k, j) in row-major order: each env's pairs in list order
     js = js + 1
     a = _polygon(t.x[ks, 0], t.y[ks, 0], t.heading[ks, 0])
     b = _polygon(t.x[ks, js], t.y[ks, js], t.heading[ks, js])
     va = _velocity(t.speed[ks, 0], t.heading[ks, 0]) * dt
     vb = _velocity(t.speed[ks, js], t.heading[ks, js]) * dt
     intersecting, will, translation = polygons_intersecting(a, b, va, vb)
-    for c in range(ks.size):  # pair by pair, in highway-env's order
-        k, j = ks[c], js[c]
-        if will[c]:
-            t.impact[k, 0] = translation[c] / 2
-            t.impact[k, j] = -translation[c] / 2
-            t.has_impact[k, 0] = t.has_impact[k, j] = True
-        if intersecting[c]:
-            t.crashed[k, 0] = t.crashed[k, j] = True
+    wk, wj, wt = ks[will], js[will], translation[will]
+    if wk.size:
+        t.impact[wk, wj] = -wt / 2
+        t.has_impact[wk, wj] = True
+        last = np.r_[wk[1:] != wk[:-1], True]  # the ego keeps its last pair's push
+        t.impact[wk[last], 0] = wt[last] / 2
+        t.has_impact[wk[last], 0] = True
+    t.crashed[ks[intersecting], 0] = True
+    t.crashed[ks[intersecting], js[intersecting]] = True
 
 
 def _velocity(speed: np.ndarray, heading: np.ndarray) -> np.ndarray:
@@ -354,31 +373,30 @@ def _interval_distance(min_a, max_a, min_b, max_b):
 def polygons_intersecting(a: np.ndarray, b: np.ndarray, disp_a: np.ndarray,
                           disp_b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``utils.are_polygons_intersecting`` for C pairs of closed polygons: (are intersecting,
-    will intersect within the displacements, the translation that separates them)."""
-    c = a.shape[0]
-    intersecting = np.ones(c, dtype=bool)
-    will = np.ones(c, dtype=bool)
-    min_distance = np.full(c, np.inf)
-    axis = np.zeros((c, 2))
+    will intersect within the displacements, the translation that separates them).
+
+    highway-env walks the edges' normals (A's, then B's) and stops early only once both answers
+    are no, when the translation is not used; so all axes are computed at once here, and the
+    translation's axis is the first of least |distance|, as its strict ``<`` keeps it."""
+    p1 = np.concatenate([a[:, :-1], b[:, :-1]], axis=1)  # (C, 8, 2): each edge's start
+    p2 = np.concatenate([a[:, 1:], b[:, 1:]], axis=1)  # and end
+    normal = np.stack([-p2[..., 1] + p1[..., 1], p2[..., 0] - p1[..., 0]], axis=-1)
+    normal = normal / np.linalg.norm(normal, axis=-1, keepdims=True)
+    proj_a = np.einsum("cpd,cnd->cnp", a, normal)
+    proj_b = np.einsum("cpd,cnd->cnp", b, normal)
+    min_a, max_a = proj_a.min(axis=2), proj_a.max(axis=2)
+    min_b, max_b = proj_b.min(axis=2), proj_b.max(axis=2)
+    intersecting = ~(_interval_distance(min_a, max_a, min_b, max_b) > 0).any(axis=1)
+    vp = np.einsum("cnd,cd->cn", normal, disp_a - disp_b)
+    min_a = np.where(vp < 0, min_a + vp, min_a)
+    max_a = np.where(vp < 0, max_a, max_a + vp)
+    swept = _interval_distance(min_a, max_a, min_b, max_b)
+    will = ~(swept > 0).any(axis=1)
+    distance = np.abs(swept)
+    best = np.argmin(distance, axis=1)
+    rows = np.arange(a.shape[0])
+    axis = normal[rows, best]
     centre = a[:, :-1].mean(axis=1) - b[:, :-1].mean(axis=1)
-    rel = disp_a - disp_b
-    for polygon in (a, b):
-        for i in range(polygon.shape[1] - 1):
-            p1, p2 = polygon[:, i], polygon[:, i + 1]
-            normal = np.stack([-p2[:, 1] + p1[:, 1], p2[:, 0] - p1[:, 0]], axis=-1)
-            normal = normal / np.linalg.norm(normal, axis=-1, keepdims=True)
-            proj_a = np.einsum("cpd,cd->cp", a, normal)
-            proj_b = np.einsum("cpd,cd->cp", b, normal)
-            min_a, max_a = proj_a.min(axis=1), proj_a.max(axis=1)
-            min_b, max_b = proj_b.min(axis=1), proj_b.max(axis=1)
-            intersecting &= ~(_interval_distance(min_a, max_a, min_b, max_b) > 0)
-            vp = np.einsum("cd,cd->c", normal, rel)
-            min_a = np.where(vp < 0, min_a + vp, min_a)
-            max_a = np.where(vp < 0, max_a, max_a + vp)
-            distance = _interval_distance(min_a, max_a, min_b, max_b)
-            will &= ~(distance > 0)
-            better = np.abs(distance) < min_distance
-            min_distance = np.where(better, np.abs(distance), min_distance)
-            toward = np.einsum("cd,cd->c", centre, normal) > 0
-            axis = np.where(better[:, None], np.where(toward[:, None], normal, -normal), axis)
-    return intersecting, will, min_distance[:, None] * axis
+    toward = np.einsum("cd,cd->c", centre, axis) > 0
+    axis = np.where(toward[:, None], axis, -axis)
+    return intersecting, will, distance[rows, best][:, None] * axis

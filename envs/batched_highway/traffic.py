@@ -74,31 +74,32 @@ def spawn(traffic: Traffic, k: int, rng: np.random.Generator, scenario: Scenario
     """Fill env ``k`` with a new episode's traffic, drawing from ``rng`` as highway-env does."""
     lanes = scenario.lanes_count
     exp_density = np.exp(-5 / 40 * lanes)
-    xs: list[float] = []
+    uniform, integers = rng.uniform, rng.integers
+    front = -np.inf  # the largest x so far: highway-env spawns each car ahead of all
 
-    def place(speed: float | None, lane_id: int | None, spacing: float) -> tuple[float, int,
-                                                                                     float]:
-        # Vehicle.create_random: a road, its end node, a lane, a speed, then a spot ahead of all.
-        # highway-env first picks a road and its end node: ``choice`` of one-element lists,
-        # which draws nothing. Its ``choice(n)`` of a lane is ``integers(0, n)``, draw for draw.
-        lane = int(lane_id if lane_id is not None else rng.integers(0, lanes))
+    def place(speed: float | None, spacing: float) -> tuple[float, int, float]:
+        # Vehicle.create_random. highway-env first picks a road and its end node: ``choice``
+        # of one-element lists, which draws nothing. Its ``choice(n)`` of a lane is
+        # ``integers(0, n)``, draw for draw.
+        lane = int(integers(0, lanes))
         if speed is None:
-            speed = rng.uniform(0.7 * sc.SPEED_LIMIT, 0.8 * sc.SPEED_LIMIT)
+            speed = uniform(0.7 * sc.SPEED_LIMIT, 0.8 * sc.SPEED_LIMIT)
         default_spacing = 12 + 1.0 * speed
         offset = spacing * default_spacing * exp_density
-        x0 = np.max(xs) if xs else 3 * offset
-        x0 += offset * rng.uniform(0.9, 1.1)
+        x0 = front if front > -np.inf else 3 * offset
+        x0 += offset * uniform(0.9, 1.1)
         return float(x0), lane, float(speed)
 
-    x0, lane0, speed0 = place(sc.EGO_SPEED, None, scenario.ego_spacing)
-    xs.append(x0)
+    x0, lane0, speed0 = place(sc.EGO_SPEED, scenario.ego_spacing)
+    front = x0
     rows = [(x0, lane0, speed0, 0.0, 0.0)]
+    density_spacing = 1 / scenario.vehicles_density
     for _ in range(scenario.vehicles_count):
-        x, lane, speed = place(None, None, 1 / scenario.vehicles_density)
-        xs.append(x)
+        x, lane, speed = place(None, density_spacing)
+        front = max(front, x)
         y = sc.LANE_WIDTH * lane
-        timer = (np.sum(np.array([x, y])) * np.pi) % sc.LANE_CHANGE_DELAY  # IDMVehicle's
-        delta = rng.uniform(low=sc.DELTA_RANGE[0], high=sc.DELTA_RANGE[1])  # randomize_behavior
+        timer = ((x + y) * np.pi) % sc.LANE_CHANGE_DELAY  # IDMVehicle's, sum(position) · π
+        delta = uniform(low=sc.DELTA_RANGE[0], high=sc.DELTA_RANGE[1])  # randomize_behavior
         rows.append((x, lane, speed, timer, delta))
 
     x, lane, speed, timer, delta = (np.array(col) for col in zip(*rows, strict=True))

@@ -1,0 +1,128 @@
+"""What the batched highway unlocks: agents trained 1M steps on the engine, certified on
+highway-env's own ``highway`` next to the IDM/MOBIL rule driver (and the MPC, continuous).
+
+Resumable at the run's grain: a training run whose folder has a finished ``summary.json`` is
+kept, any other is started again from scratch; a certification whose ``compare.json`` exists is
+kept. Run it again after an interruption and it picks up where it stopped.
+
+    python benchmarks/batched_highway_campaign.py --stage train --jobs 2
+    python benchmarks/batched_highway_campaign.py --stage certify
+    python benchmarks/batched_highway_campaign.py --only discrete   # one world's part
+
+Everything goes under ``runs/batched_highway_campaign/`` (git-ignored); the certification
+tables are copied to ``benchmarks/results/batched_highway_campaign/``. docs/batched_highway.md
+gives the numbers with the machine they came from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path("runs/batched_highway_campaign")
+RESULTS = Path("benchmarks/results/batched_highway_campaign")
+STEPS = 1_000_000
+ENVS = 64
+SEEDS = (0, 1)
+
+
+@dataclass(frozen=True)
+class World:
+    name: str  # the campaign's name for it
+    train_env: str  # the engine's alias
+    certify_env: str  # highway-env's world of the same scenario
+    agents: tuple[str, ...]
+    controllers: tuple[str, ...]
+
+
+WORLDS = (
+    World("discrete", "highway-batched", "highway", ("ppo", "safeguard", "dqn"), ("rule",)),
+    World("continuous", "highway-batched-continuous", "highway-continuous",
+          ("td3", "safeguard"), ("rule", "mpc")),
+)
+
+
+def run_dir(world: World, agent: str, seed: int) -> Path:
+    return ROOT / world.name / "runs" / agent / f"seed{seed}"
+
+
+def finished(folder: Path) -> bool:
+    summary = folder / "summary.json"
+    return summary.is_file() and json.loads(summary.read_text()).get("status") == "finished"
+
+
+def train_one(world: World, agent: str, seed: int, steps: int) -> str:
+    folder = run_dir(world, agent, seed)
+    if finished(folder):
+        return f"{world.name} {agent} seed {seed}: kept"
+    if folder.exists():
+        shutil.rmtree(folder)  # an interrupted run starts again (resume is issue 15's)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    cmd = [sys.executable, "-m", "safedrl.cli", "train", agent, world.train_env,
+           "--steps", str(steps), "--envs", str(ENVS), "--seed", str(seed),
+           "--out", str(folder)]
+    with open(folder.parent / f"seed{seed}.log", "w") as log:
+        code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
+    wall = time.perf_counter() - start
+    return f"{world.name} {agent} seed {seed}: exit {code}, {wall / 60:.1f} min"
+
+
+def certify(world: World, env: str, episodes: int, eval_envs: int) -> str:
+    out = ROOT / world.name / f"certify-{env}"
+    if (out / "compare.json").is_file():
+        return f"{world.name} on {env}: kept"
+    if out.exists():
+        shutil.rmtree(out)
+    deciders = list(world.controllers)
+    for agent in world.agents:
+        for seed in SEEDS:
+            folder = run_dir(world, agent, seed)
+            if finished(folder):
+                deciders.append(f"{agent}:{folder / 'checkpoint.pt'}")
+    start = time.perf_counter()
+    cmd = [sys.executable, "-m", "safedrl.cli", "compare", env, "--deciders", ",".join(deciders),
+           "--episodes", str(episodes), "--eval-envs", str(eval_envs), "--out", str(out)]
+    code = subprocess.call(cmd)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    for name in ("compare.md", "compare.json"):
+        if (out / name).is_file():
+            shutil.copy(out / name, RESULTS / f"{world.name}-{env}-{name}")
+    return f"{world.name} on {env}: exit {code}, {(time.perf_counter() - start) / 60:.1f} min"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--stage", choices=("train", "certify", "all"), default="all")
+    parser.add_argument("--only", choices=[w.name for w in WORLDS])
+    parser.add_argument("--jobs", type=int, default=2, help="training runs at once")
+    parser.add_argument("--steps", type=int, default=STEPS)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--eval-envs", type=int, default=2)
+    parser.add_argument("--engine-too", action="store_true",
+                        help="also certify on the engine (the transfer check)")
+    args = parser.parse_args()
+    worlds = [w for w in WORLDS if args.only in (None, w.name)]
+    if args.stage in ("train", "all"):
+        # Seed-major: every agent's first seed before any second one.
+        todo = [(w, a, s) for w in worlds for s in SEEDS for a in w.agents]
+        with ThreadPoolExecutor(args.jobs) as pool:
+            for line in pool.map(lambda job: train_one(*job, args.steps), todo):
+                print(line, flush=True)
+    if args.stage in ("certify", "all"):
+        for w in worlds:
+            print(certify(w, w.certify_env, args.episodes, args.eval_envs), flush=True)
+            if args.engine_too:
+                print(certify(w, w.train_env, args.episodes, args.eval_envs), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
