@@ -129,6 +129,34 @@ def test_state_transfer_mid_episode_then_20_decisions(alias):
     assert sum(lengths) >= 0.8 * 20 * len(lengths)
 
 
+@pytest.mark.parametrize("alias", ["highway", "highway-continuous"])
+def test_other_settings_match_highway_env_too(alias):
+    """The settings the engine takes (lanes, cars, density, duration, reward weights, headway
+    threshold) change highway-env's episode and the engine's alike."""
+    config = {"lanes_count": 4, "vehicles_count": 30, "vehicles_density": 1.5, "duration": 20,
+              "ego_spacing": 1.0, "collision_reward": -0.5, "reward_speed_range": (22, 28)}
+    continuous = alias.endswith("continuous")
+    engine_alias = "highway-batched-continuous" if continuous else "highway-batched"
+    agreed_total = steps_total = 0
+    for seed in range(3):
+        he = make_env(alias, config=dict(config), headway_s=1.5)
+        engine_env = make_env(engine_alias, config=dict(config), headway_s=1.5)
+        he.reset(seed=seed)
+        engine_env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+
+        def actions(_, rng=rng):
+            if continuous:
+                return (np.array([0.3, 0.0]) + 0.1 * rng.uniform(-1, 1, 2)).astype(np.float32)
+            return int(rng.choice([1, 1, 3, 0, 2, 4]))
+
+        agreed, records = _lockstep(he, engine_env, engine_env.unwrapped.batch, actions, 200)
+        agreed_total += agreed
+        steps_total += len(records)
+    print(f"{alias} with other settings: {agreed_total} of {steps_total} decisions agree")
+    assert agreed_total >= 0.8 * steps_total
+
+
 def test_rule_driver_scores_alike_on_both():
     """The IDM/MOBIL rule driver (controllers/highway_rule.py) drives the engine through its
     highway-env mirror; its episodes match highway-env's."""
