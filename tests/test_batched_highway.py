@@ -129,20 +129,27 @@ def test_state_transfer_mid_episode_then_20_decisions(alias):
     assert sum(lengths) >= 0.8 * 20 * len(lengths)
 
 
+OTHER_SETTINGS = (
+    {"lanes_count": 4, "vehicles_count": 30, "vehicles_density": 1.5, "duration": 20,
+     "ego_spacing": 1.0, "collision_reward": -0.5, "reward_speed_range": (22, 28)},
+    {"lanes_count": 1, "vehicles_count": 2},  # fewer cars than observation rows
+)
+
+
+@pytest.mark.parametrize("config", OTHER_SETTINGS, ids=["4-lanes-30-cars", "1-lane-2-cars"])
 @pytest.mark.parametrize("alias", ["highway", "highway-continuous"])
-def test_other_settings_match_highway_env_too(alias):
+def test_other_settings_match_highway_env_too(alias, config):
     """The settings the engine takes (lanes, cars, density, duration, reward weights, headway
     threshold) change highway-env's episode and the engine's alike."""
-    config = {"lanes_count": 4, "vehicles_count": 30, "vehicles_density": 1.5, "duration": 20,
-              "ego_spacing": 1.0, "collision_reward": -0.5, "reward_speed_range": (22, 28)}
     continuous = alias.endswith("continuous")
     engine_alias = "highway-batched-continuous" if continuous else "highway-batched"
     agreed_total = steps_total = 0
     for seed in range(3):
         he = make_env(alias, config=dict(config), headway_s=1.5)
         engine_env = make_env(engine_alias, config=dict(config), headway_s=1.5)
-        he.reset(seed=seed)
-        engine_env.reset(seed=seed)
+        he_obs, _ = he.reset(seed=seed)
+        en_obs, _ = engine_env.reset(seed=seed)
+        np.testing.assert_allclose(en_obs, he_obs, atol=TOL)
         rng = np.random.default_rng(seed)
 
         def actions(_, rng=rng):
@@ -239,6 +246,29 @@ def test_vector_env_autoresets_in_the_same_step_and_seeds_env_i_with_seed_plus_i
     assert finished >= 3
 
 
+def test_reset_conventions_match_highway_env_and_gymnasium():
+    # highway-env's reset samples the action space (for info["action"]): seeded before the
+    # reset, the space gives the same samples after it on both.
+    samples = {}
+    for alias in ("highway", "highway-batched"):
+        env = make_env(alias)
+        env.action_space.seed(0)
+        _, info = env.reset(seed=0)
+        samples[alias] = [int(env.action_space.sample()) for _ in range(5)]
+        assert "action" in info
+    assert samples["highway"] == samples["highway-batched"]
+    # gymnasium's partial reset: only the masked envs start new episodes.
+    vec = BatchedHighwayVectorEnv(3)
+    first, _ = vec.reset(seed=0)
+    vec.step(np.ones(3, dtype=int))
+    moved, *_ = vec.step(np.ones(3, dtype=int))
+    again, _ = vec.reset(seed=[0, 1, 2], options={"reset_mask": np.array([True, False, False])})
+    np.testing.assert_array_equal(again[0], first[0])
+    np.testing.assert_array_equal(again[1:], moved[1:])
+    with pytest.raises(ValueError, match="reset_mask"):
+        vec.reset(options={"config": {}})
+
+
 def test_registered_aliases_spaces_and_checker():
     assert "highway-batched" in ENVS and "highway-batched-continuous" in ENVS
     discrete, continuous = make_env("highway-batched"), make_env("highway-batched-continuous")
@@ -276,6 +306,21 @@ def test_bad_input_is_a_clear_error():
         make_env("highway-batched", config={"lanes": 4})
     with pytest.raises(UsageError, match="headway_s"):
         make_env("highway-batched", headway_s=0.0)
+
+
+def test_a_policy_trained_on_the_engine_scores_alike_on_highway_env(in_tmp, capsys):
+    """Train on the engine only, certify on both: the same seeded episodes, the same numbers
+    (the campaign of docs/batched_highway.md does this at 1M steps and 100 episodes)."""
+    assert main(["train", "dqn", "highway-batched", "--steps", "600", "--envs", "8",
+                 "--eval-episodes", "1", "--set", "learning_starts=200", "--out", "run"]) == 0
+    results = {}
+    for env in ("highway", "highway-batched"):
+        capsys.readouterr()
+        assert main(["eval", "run/checkpoint.pt", env, "--episodes", "4", "--json"]) == 0
+        results[env] = json.loads(capsys.readouterr().out)
+    for key in ("return_mean", "length_mean", "violations", "cost_mean"):
+        assert results["highway"][key] == pytest.approx(results["highway-batched"][key],
+                                                        abs=1e-6), key
 
 
 def test_cli_lists_trains_natively_and_refuses_bad_vector_modes(in_tmp, capsys):

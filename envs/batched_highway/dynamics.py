@@ -2,7 +2,8 @@
 
 Every formula is highway-env's (``ControlledVehicle``, ``IDMVehicle``, ``Vehicle.step``,
 ``Road.neighbour_vehicles``, ``RoadObject.handle_collisions``), written over arrays of K envs × M
-vehicles and evaluated in the same floating-point order where that order is visible. Two places
+vehicles and evaluated in the same floating-point order, its dot products and norms through
+numpy's dot loop as its ``np.dot`` computes them (:func:`dot2`). Two places
 where highway-env is sequential are kept sequential:
 
 - its cars act one after the other, and a car already changing lanes aborts when a car *earlier in
@@ -21,6 +22,18 @@ from envs.batched_highway import scenario as sc
 from envs.batched_highway.traffic import Traffic, closest_lane, speed_to_index
 
 SQRT_AB = float(np.sqrt(-sc.COMFORT_ACC_MAX * sc.COMFORT_ACC_MIN))
+
+
+def dot2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Dot products of 2-vectors along the last axis, rounded as highway-env's ``np.dot`` (and
+    1-D ``np.linalg.norm``) round them: numpy's dot loop, which a BLAS ``ddot`` may fuse into
+    one multiply-add; ``a0 * b0 + a1 * b1`` written out can differ in the last bit."""
+    return np.vecdot(a, b)
+
+
+def norm2(a: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm`` of 2-vectors along the last axis, as highway-env computes it."""
+    return np.sqrt(dot2(a, a))
 
 
 def not_zero(x: np.ndarray, eps: float = 1e-2) -> np.ndarray:
@@ -154,7 +167,8 @@ def idm(kin: Kinematics, delta: np.ndarray, ego: np.ndarray | None,
 
 def desired_gap(v, cos_h, sin_h, v_front, cos_front, sin_front):
     """``IDMVehicle.desired_gap`` (velocities projected on the follower's heading)."""
-    dv = (v * cos_h - v_front * cos_front) * cos_h + (v * sin_h - v_front * sin_front) * sin_h
+    relative = np.stack([v * cos_h - v_front * cos_front, v * sin_h - v_front * sin_front], -1)
+    dv = dot2(relative, np.stack([cos_h, sin_h], -1))
     return sc.DISTANCE_WANTED + v * sc.TIME_WANTED + v * dv / (2 * SQRT_AB)
 
 
@@ -327,7 +341,7 @@ def collide_ego(t: Traffic, dt: float) -> None:
     their velocities. An overlap crashes both; a predicted one pushes them apart next step."""
     dx = t.x[:, 1:] - t.x[:, :1]
     dy = t.y[:, 1:] - t.y[:, :1]
-    near = np.sqrt(dx * dx + dy * dy) <= sc.DIAGONAL + t.speed[:, :1] * dt
+    near = norm2(np.stack([dx, dy], -1)) <= sc.DIAGONAL + t.speed[:, :1] * dt
     if not near.any():
         return
     ks, js = np.nonzero(near)  # (k, j) in row-major order: each env's pairs in list order
@@ -381,13 +395,13 @@ def polygons_intersecting(a: np.ndarray, b: np.ndarray, disp_a: np.ndarray,
     p1 = np.concatenate([a[:, :-1], b[:, :-1]], axis=1)  # (C, 8, 2): each edge's start
     p2 = np.concatenate([a[:, 1:], b[:, 1:]], axis=1)  # and end
     normal = np.stack([-p2[..., 1] + p1[..., 1], p2[..., 0] - p1[..., 0]], axis=-1)
-    normal = normal / np.linalg.norm(normal, axis=-1, keepdims=True)
-    proj_a = np.einsum("cpd,cnd->cnp", a, normal)
-    proj_b = np.einsum("cpd,cnd->cnp", b, normal)
+    normal = normal / norm2(normal)[..., None]
+    proj_a = dot2(a[:, None, :, :], normal[:, :, None, :])  # (C, 8 axes, 5 points)
+    proj_b = dot2(b[:, None, :, :], normal[:, :, None, :])
     min_a, max_a = proj_a.min(axis=2), proj_a.max(axis=2)
     min_b, max_b = proj_b.min(axis=2), proj_b.max(axis=2)
     intersecting = ~(_interval_distance(min_a, max_a, min_b, max_b) > 0).any(axis=1)
-    vp = np.einsum("cnd,cd->cn", normal, disp_a - disp_b)
+    vp = dot2(normal, (disp_a - disp_b)[:, None, :])
     min_a = np.where(vp < 0, min_a + vp, min_a)
     max_a = np.where(vp < 0, max_a, max_a + vp)
     swept = _interval_distance(min_a, max_a, min_b, max_b)
@@ -397,6 +411,6 @@ def polygons_intersecting(a: np.ndarray, b: np.ndarray, disp_a: np.ndarray,
     rows = np.arange(a.shape[0])
     axis = normal[rows, best]
     centre = a[:, :-1].mean(axis=1) - b[:, :-1].mean(axis=1)
-    toward = np.einsum("cd,cd->c", centre, axis) > 0
+    toward = dot2(centre, axis) > 0
     axis = np.where(toward[:, None], axis, -axis)
     return intersecting, will, distance[rows, best][:, None] * axis

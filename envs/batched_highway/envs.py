@@ -71,8 +71,10 @@ class BatchedHighwayVectorEnv(VectorEnv):
 
     def reset(self, *, seed: int | list[int | None] | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        options = dict(options or {})
+        mask = options.pop("reset_mask", None)
         if options:
-            raise ValueError(f"the batched highway takes no reset options, got "
+            raise ValueError(f"the batched highway takes no reset options but reset_mask, got "
                              f"{sorted(options)}")
         if seed is None:
             seeds: list[int | None] = [None] * self.num_envs
@@ -82,9 +84,17 @@ class BatchedHighwayVectorEnv(VectorEnv):
             seeds = list(seed)
             if len(seeds) != self.num_envs:
                 raise ValueError(f"reset needs {self.num_envs} seeds, got {len(seeds)}")
-        if seed is not None:
-            self.action_space.seed(seeds[0])
-        self.batch.reset(np.arange(self.num_envs), seeds)
+        rows = np.arange(self.num_envs)
+        if mask is not None:  # gymnasium's partial reset
+            mask = np.asarray(mask, dtype=bool)
+            if mask.shape != (self.num_envs,):
+                raise ValueError(f"reset_mask must have shape ({self.num_envs},), got "
+                                 f"{mask.shape}")
+            if not self._started and not mask.all():
+                raise ValueError("the first reset must reset every env")
+            rows = np.flatnonzero(mask)
+            seeds = [seeds[k] for k in rows]
+        self.batch.reset(rows, seeds)
         self._started = True
         everyone = np.ones(self.num_envs, dtype=bool)
         return self.batch.observe(), _rows_info(self.batch.info(), everyone)
@@ -94,6 +104,7 @@ class BatchedHighwayVectorEnv(VectorEnv):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         obs, rewards, terminated, truncated, info = self.batch.step(actions)
+        info["action"] = np.asarray(actions)  # highway-env's info names the action taken
         done = terminated | truncated
         everyone = np.ones(self.num_envs, dtype=bool)
         if not done.any():
@@ -139,7 +150,8 @@ class BatchedHighwayEnv(gym.Env):
         self.batch.reset([0], rngs=[self.np_random])
         self._episode = object()
         self._started = True
-        return self.batch.observe()[0], self._info()
+        # highway-env's reset puts a sampled action in its info, drawing on the action space.
+        return self.batch.observe()[0], self._info(self.action_space.sample())
 
     def step(self, action: Any):
         if not self._started:
@@ -156,14 +168,16 @@ class BatchedHighwayEnv(gym.Env):
                                  f"in [0, 4]), got shape {action.shape}")
             batch_action = action.reshape(1)
         obs, rewards, terminated, truncated, _ = self.batch.step(batch_action)
-        return obs[0], float(rewards[0]), bool(terminated[0]), bool(truncated[0]), self._info()
+        return (obs[0], float(rewards[0]), bool(terminated[0]), bool(truncated[0]),
+                self._info(action))
 
-    def _info(self) -> dict[str, Any]:
+    def _info(self, action: Any) -> dict[str, Any]:
         info = self.batch.info()
         out = {key: info[key][0] for key in ("speed", "crashed", "cost", "margin", "headway")}
         out = {key: (bool(v) if key == "crashed" else float(v)) for key, v in out.items()}
         out["danger"] = list(info["danger"][0])
         out["rewards"] = {key: float(v[0]) for key, v in info["rewards"].items()}
+        out["action"] = action
         return out
 
     def road_state(self):

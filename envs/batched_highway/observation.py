@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from envs.batched_highway import scenario as sc
+from envs.batched_highway.dynamics import norm2
 from envs.batched_highway.traffic import Traffic
 
 VEHICLES = 5  # rows: the ego and 4 others
@@ -32,11 +33,15 @@ def observe(t: Traffic, lanes: int) -> np.ndarray:
     vy = t.speed * np.sin(t.heading)
     dx = t.x[:, 1:] - t.x[:, :1]
     dy = t.y[:, 1:] - t.y[:, :1]
-    seen = (np.sqrt(dx * dx + dy * dy) < sc.PERCEPTION_DISTANCE) & (dx > -2 * sc.LENGTH)
+    seen = (norm2(np.stack([dx, dy], -1)) < sc.PERCEPTION_DISTANCE) & (dx > -2 * sc.LENGTH)
+    if seen.shape[1] < VEHICLES - 1:  # fewer cars than rows: pad with cars never seen
+        pad = VEHICLES - 1 - seen.shape[1]
+        seen = np.concatenate([seen, np.zeros((k, pad), dtype=bool)], axis=1)
+        dx = np.concatenate([dx, np.zeros((k, pad))], axis=1)
     order = np.argsort(np.where(seen, np.abs(dx), np.inf), axis=1, kind="stable")
     order = order[:, :VEHICLES - 1]
     present = np.take_along_axis(seen, order, axis=1)
-    others = order + 1
+    others = np.minimum(order + 1, t.m - 1)  # a padded column reads some car, then zeroed
 
     rows = np.zeros((k, VEHICLES, len(FEATURES)))
     rows[:, 0, 0] = 1.0

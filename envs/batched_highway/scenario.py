@@ -140,7 +140,8 @@ class Scenario:
              f"vehicles_density must lie in (0, 10], got {self.vehicles_density!r}")
         need(0 < self.ego_spacing <= 10,
              f"ego_spacing must lie in (0, 10], got {self.ego_spacing!r}")
-        # Past 10 km the straight road ends, where highway-env would pick a next lane.
+        # highway-env's road is 10 km long and leads nowhere (its cars keep their lane past
+        # the end, off the road); 200 s keeps the ego on it at any speed it can reach.
         need(0 < self.duration <= 200, f"duration must lie in (0, 200] s, got {self.duration!r}")
         need(0.0 < self.headway_s < math.inf,
              f"headway_s must be a positive number of seconds, got {self.headway_s!r}")

@@ -21,8 +21,15 @@ ROAD = ("0", "1")  # highway-env's straight road runs from node "0" to node "1"
 
 def load(batch: HighwayBatch, k: int, env) -> None:
     """Copy highway-env env ``env``'s (a ``highway`` world, wrapped or not) scene into env
-    ``k`` of ``batch``; the scenarios must have the same car count and action type."""
+    ``k`` of ``batch``; the scenarios must have the same settings and action type."""
     u = env.unwrapped
+    theirs = {key: u.config.get(key) for key in batch.scenario.highway_env_config()}
+    ours = batch.scenario.highway_env_config()
+    differ = [key for key in ours if not np.array_equal(np.asarray(theirs[key]),
+                                                        np.asarray(ours[key]))]
+    if differ or u.headway_s != batch.scenario.headway_s:
+        raise ValueError(f"highway-env's scene and the engine have different settings: "
+                         f"{', '.join(differ) or 'headway_s'}")
     vehicles = u.road.vehicles
     t = batch.traffic
     if len(vehicles) != t.m or u.vehicle is not vehicles[0]:
