@@ -5,6 +5,7 @@ actions."""
 import numpy as np
 import pytest
 import torch
+from toy_envs import drive
 
 from envs import make_env
 from safedrl.agents.dqn import DQN, DQNConfig
@@ -29,18 +30,7 @@ def build(name: str, device: str, seed: int = 0):
 
 def run(agent, env, steps: int) -> list[dict[str, float]]:
     """``steps`` env steps of training; the update logs it returned."""
-    updates = []
-    obs, _ = env.reset(seed=0)
-    for _ in range(steps):
-        action = agent.act(obs, explore=True)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        logs = agent.observe(obs, action, float(reward), float(info["cost"]), next_obs,
-                             terminated, truncated)
-        if logs:
-            updates.append(logs)
-        obs = next_obs
-        if terminated or truncated:
-            obs, _ = env.reset()
+    updates = drive(agent, env, steps)
     env.close()
     return updates
 

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from toy_envs import drive
 
 from envs import make_env
 from safedrl.agents.base import Agent
@@ -47,20 +48,12 @@ def _build(name: str, device: str, seed: int = 0) -> tuple[Agent, Any]:
 
 def _drive(agent: Agent, env: Any, steps: int, seed: int = 0) -> int:
     """act/observe as the training loop does; returns the number of updates seen."""
-    updates = 0
-    obs, _ = env.reset(seed=seed)
-    for _ in range(steps):
-        action = agent.act(obs, explore=True)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        logs = agent.observe(obs, action, float(reward), float(info["cost"]), next_obs,
-                             terminated, truncated)
-        if logs:
-            updates += 1
-            # (the measured violation rate is NaN until an episode has finished)
-            assert all(np.isfinite(v) for k, v in logs.items()
-                       if k != "measured_violation_rate"), logs
-        obs = env.reset()[0] if terminated or truncated else next_obs
-    return updates
+    updates = drive(agent, env, steps, seed)
+    for logs in updates:
+        # (the measured violation rate is NaN until an episode has finished)
+        assert all(np.isfinite(v) for k, v in logs.items()
+                   if k != "measured_violation_rate"), logs
+    return len(updates)
 
 
 def _observations(env: Any, n: int = 32) -> list[np.ndarray]:

@@ -39,12 +39,23 @@ class Ledge(gym.Env):
         return self._obs(), self.PAY[self.x], False, self.t >= self.LENGTH, self._info()
 
 
-def train_on(agent, env: gym.Env, steps: int, seed: int = 0):
-    """Drive ``agent`` through ``steps`` env steps (the training loop, minus the files)."""
+def drive(agent, env: gym.Env, steps: int, seed: int = 0) -> list[dict[str, float]]:
+    """``steps`` env steps of act/observe as the training loop does (minus the files); the
+    logs of every update, in order."""
+    updates = []
     obs, _ = env.reset(seed=seed)
     for _ in range(steps):
         action = agent.act(obs, explore=True)
         next_obs, reward, terminated, truncated, info = env.step(action)
-        agent.observe(obs, action, float(reward), info["cost"], next_obs, terminated, truncated)
+        logs = agent.observe(obs, action, float(reward), float(info["cost"]), next_obs,
+                             terminated, truncated)
+        if logs:
+            updates.append(logs)
         obs = env.reset()[0] if terminated or truncated else next_obs
+    return updates
+
+
+def train_on(agent, env: gym.Env, steps: int, seed: int = 0):
+    """Drive ``agent`` through ``steps`` env steps; the agent."""
+    drive(agent, env, steps, seed)
     return agent
