@@ -216,8 +216,7 @@ def ego_meta_action(t: Traffic, actions: np.ndarray, lanes: int, rows: np.ndarra
 
 def act(t: Traffic, lanes: int, continuous: bool) -> None:
     """``road.act()``: the ego's controllers (discrete) and every IDM car's IDM and MOBIL."""
-    if not continuous:
-        t.steering[:, 0] = steering_control(t, t.target_lane)[:, 0]
+    if not continuous:  # its steering below, with the cars' (its target lane is its own)
         t.acceleration[:, 0] = sc.KP_A * (t.target_speed[:, 0] - t.speed[:, 0])
     idm_car = ~t.crashed
     idm_car[:, 0] = False
@@ -273,9 +272,11 @@ def act(t: Traffic, lanes: int, continuous: bool) -> None:
         acc = np.where(lane_change,
                        np.minimum(acc, idm(kin, t.delta, me, front_target)), acc)
     acc = np.clip(acc, -sc.ACC_MAX, sc.ACC_MAX)
-    steering = np.clip(steering_control(t, t.target_lane), -sc.MAX_STEERING, sc.MAX_STEERING)
+    steering = steering_control(t, t.target_lane)  # clipped, as highway-env's act clips again
     t.acceleration = np.where(idm_car, acc, t.acceleration)
     t.steering = np.where(idm_car, steering, t.steering)
+    if not continuous:
+        t.steering[:, 0] = steering[:, 0]
 
 
 def _aborts(t: Traffic, kin: Kinematics, changing: np.ndarray, pre_target: np.ndarray,

@@ -102,21 +102,20 @@ class HighwayBatch:
             dynamics.act(t, s.lanes_count, s.continuous)
             dynamics.step(t, dt, s.lanes_count)
             t.steps += 1
-        return self.observe(), *self.outcome(), self.info()
+        r, terms = reward.rewards(t, s)
+        return (self.observe(), r.astype(np.float64), reward.terminated(t, s),
+                reward.truncated(t, s), self.info(terms))
 
     # -- read-outs -------------------------------------------------------------------------
 
     def observe(self) -> np.ndarray:
         return observation.observe(self.traffic, self.scenario.lanes_count)
 
-    def outcome(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        r, _ = reward.rewards(self.traffic, self.scenario)
-        return (r.astype(np.float64), reward.terminated(self.traffic, self.scenario),
-                reward.truncated(self.traffic, self.scenario))
-
-    def info(self) -> dict[str, Any]:
-        """highway-env's info (speed, crashed, rewards) and the danger set's fields."""
+    def info(self, terms: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+        """highway-env's info (speed, crashed, rewards) and the danger set's fields; ``terms``
+        are the reward's, when the caller has them already."""
         t = self.traffic
-        _, terms = reward.rewards(t, self.scenario)
+        if terms is None:
+            _, terms = reward.rewards(t, self.scenario)
         return {"speed": t.speed[:, 0].copy(), "crashed": t.crashed[:, 0].copy(),
                 "rewards": terms, **reward.safety(t, self.scenario)}

@@ -25,8 +25,7 @@ from envs.batched_highway import observation
 from envs.batched_highway.engine import HighwayBatch
 from envs.batched_highway.scenario import Scenario
 from envs.highway import DEFAULT_HEADWAY_S
-
-MAX_BATCH = 4096  # envs of one engine: past this, one step's arrays outgrow the caches by far
+from safedrl.vector import MAX_ENVS as MAX_BATCH  # a run's envs: one engine at most
 
 
 def _spaces(continuous: bool) -> tuple[spaces.Box, spaces.Space]:

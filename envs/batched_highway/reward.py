@@ -14,7 +14,7 @@ import numpy as np
 
 from envs.batched_highway import scenario as sc
 from envs.batched_highway.scenario import Scenario
-from envs.batched_highway.traffic import Traffic
+from envs.batched_highway.traffic import Traffic, leader_gaps
 
 REASONS = ("crash", "offroad", "headway")
 
@@ -61,15 +61,11 @@ def truncated(t: Traffic, s: Scenario) -> np.ndarray:
 def headway(t: Traffic) -> np.ndarray:
     """(K,) time headway [s] to the nearest car ahead on the ego's tracked lane (bumper to
     bumper over the ego's speed); inf with nobody ahead or a stopped ego."""
-    x = t.x
-    ahead = (t.lane == t.lane[:, :1]) & (x >= x[:, :1])
-    ahead[:, 0] = False
-    nearest = np.min(np.where(ahead, x, np.inf), axis=1)
-    gap = nearest - x[:, 0] - 0.5 * (sc.LENGTH + sc.LENGTH)
+    gap = leader_gaps(t.x, t.lane)
     speed = t.speed[:, 0]
     with np.errstate(invalid="ignore", divide="ignore"):
         out = np.maximum(gap, 0.0) / speed
-    return np.where(speed <= 0.0, np.inf, np.where(np.isfinite(nearest), out, np.inf))
+    return np.where(speed <= 0.0, np.inf, np.where(np.isfinite(gap), out, np.inf))
 
 
 def safety(t: Traffic, s: Scenario) -> dict[str, Any]:

@@ -126,7 +126,7 @@ def spawn(traffic: Traffic, k: int, rng: np.random.Generator, scenario: Scenario
         traffic.speed_index[k] = index
         traffic.target_speed[k, 0] = sc.TARGET_SPEEDS[index]
     # The project's highway moves its ego back until it starts far enough behind its leader.
-    gap = leader_gap(traffic, k)
+    gap = float(leader_gaps(traffic.x[k], traffic.lane[k]))
     if gap < scenario.start_gap:
         traffic.x[k, 0] = traffic.x[k, 0] - (scenario.start_gap - gap)
 
@@ -138,12 +138,11 @@ def speed_to_index(speed: np.ndarray | float) -> np.ndarray:
     return np.clip(np.round(x * (speeds.size - 1)), 0, speeds.size - 1).astype(np.int64)
 
 
-def leader_gap(traffic: Traffic, k: int) -> float:
-    """Bumper-to-bumper gap [m] from env ``k``'s ego to the nearest car ahead on its tracked
-    lane (envs/highway.py's ``leader``), inf if none."""
-    x = traffic.x[k]
-    ahead = (traffic.lane[k] == traffic.lane[k, 0]) & (x >= x[0])
-    ahead[0] = False
-    if not ahead.any():
-        return np.inf
-    return float(np.min(x[ahead]) - x[0] - sc.LENGTH)
+def leader_gaps(x: np.ndarray, lane: np.ndarray) -> np.ndarray:
+    """Bumper-to-bumper gap [m] from each env's ego (column 0 of ``x`` and ``lane``, any
+    leading shape) to the nearest car at or ahead of it on its tracked lane (envs/highway.py's
+    ``leader``); inf where there is none."""
+    ahead = (lane == lane[..., :1]) & (x >= x[..., :1])
+    ahead[..., 0] = False
+    nearest = np.min(np.where(ahead, x, np.inf), axis=-1)
+    return nearest - x[..., 0] - 0.5 * (sc.LENGTH + sc.LENGTH)
