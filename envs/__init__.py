@@ -1,16 +1,32 @@
 """The worlds, registered with gymnasium under ``safedrl/…``, and their short aliases.
 
 Every env here reports the cost fields of docs/design.md in ``info``: ``cost``, ``danger``,
-``margin``. :func:`make_env` takes an alias or any gymnasium id; a third-party env without a danger
-set is wrapped in :class:`safedrl.safety.CostWrapper`, so it reports zero cost and infinite margin.
+``margin``. :func:`make_env` takes an alias, any gymnasium id, or ``module:id`` for an env that a
+package registers on import (:mod:`envs.third_party`), with options checked by
+:mod:`envs.options`. A third-party env is wrapped in :class:`safedrl.safety.CostWrapper`: one that
+reports its own ``info["cost"]`` keeps it, one without a danger set reports zero cost and
+infinite margin.
 """
 
 from __future__ import annotations
 
+import contextlib
+import sys
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
 
+from envs.options import make_kwargs, parse_env_options
+from envs.third_party import (
+    CostFromStep,
+    flat_observations,
+    headless,
+    import_modules,
+    own_registry_maker,
+    split_env_name,
+)
 from safedrl.errors import UsageError
 from safedrl.safety import CostWrapper
 
@@ -63,13 +79,21 @@ def _register() -> None:
 _register()
 
 
-def resolve_env_id(name: str) -> str:
-    """Alias or gymnasium id → gymnasium id; a UsageError naming the choices otherwise."""
+def resolve_env_id(name: str, imports: Iterable[str] = ()) -> str:
+    """Alias, gymnasium id or ``module:id`` → gymnasium id (importing ``imports`` and the
+    module first); a UsageError naming the choices otherwise."""
+    import_modules(imports)
     if name in ENVS:
         return ENVS[name][0]
-    if name in gym.registry:
-        return name
-    raise UsageError(f"unknown env {name!r}; allowed: the aliases {', '.join(ENVS)}, "
+    module, env_id = split_env_name(name)
+    if module is not None:
+        import_modules([module])
+    if env_id in gym.registry or own_registry_maker(module, env_id) is not None:
+        return env_id
+    hint = (f"; {module!r} was imported but registers no such id" if module else
+            "; an id that a package registers on import is named MODULE:ID, or with "
+            "--import MODULE")
+    raise UsageError(f"unknown env {name!r}{hint}; allowed: the aliases {', '.join(ENVS)}, "
                      "or any registered gymnasium id such as CartPole-v1")
 
 
@@ -81,11 +105,49 @@ def alias_of(env_id: str) -> str:
     return env_id.replace("/", "_")
 
 
-def make_env(name: str, **kwargs: Any) -> gym.Env:
-    """Make an env by alias or id, with the cost fields guaranteed in ``info``."""
-    env_id = resolve_env_id(name)
+def make_env(name: str, imports: Iterable[str] = (),
+             options: Mapping[str, Any] | None = None, **kwargs: Any) -> gym.Env:
+    """Make an env by alias, id or ``module:id``, with the cost fields guaranteed in ``info``.
+
+    ``options`` are env options as a user gives them (strings or typed values, checked by
+    :mod:`envs.options`); ``kwargs`` go to ``gym.make`` as they are.
+    """
+    env_id = resolve_env_id(name, imports)
+    module, _ = split_env_name(name)
+    own_make = None if env_id in gym.registry else own_registry_maker(module, env_id)
+    if own_make is None:
+        typed = parse_env_options(name, env_id, options or {})
+        kwargs = headless(env_id, {**make_kwargs(env_id, typed), **kwargs})
+    else:  # a package's own registry (Safety-Gymnasium): its options are its own
+        kwargs = {**dict(options or {}), **kwargs}
     try:
-        env = gym.make(env_id, **kwargs)
+        # What a package prints while its env is made goes to stderr: `--json` output stays
+        # one object.
+        with contextlib.redirect_stdout(sys.stderr if env_id not in OWN_IDS else sys.stdout):
+            env = gym.make(env_id, **kwargs) if own_make is None else CostFromStep(
+                own_make(env_id, **kwargs))
     except TypeError as exc:
         raise UsageError(f"bad env option for {name!r}: {exc}") from None
-    return env if env_id in OWN_IDS else CostWrapper(env)
+    except ValueError as exc:
+        if not options:  # a caller's own keywords: its bug, not a user's option
+            raise
+        raise UsageError(f"bad env option for {name!r}: {exc}") from None
+    if env_id in OWN_IDS:
+        return env
+    return CostWrapper(flat_observations(env))
+
+
+@dataclass(frozen=True)
+class EnvMaker:
+    """:func:`make_env` with a run's imports and options bound: a name → an env, picklable,
+    so that subprocess envs and evaluation workers make the env the same way."""
+
+    imports: tuple[str, ...] = ()
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __call__(self, name: str, **kwargs: Any) -> gym.Env:
+        return make_env(name, self.imports, self.options, **kwargs)
+
+    def checked(self, name: str) -> dict[str, Any]:
+        """The options typed for env ``name`` (a UsageError if one does not fit)."""
+        return parse_env_options(name, resolve_env_id(name, self.imports), self.options)

@@ -18,11 +18,19 @@ FORMAT = "safedrl-checkpoint/1"
 
 
 def save_checkpoint(path: str | Path, *, agent: str, env: str, config: dict[str, Any],
-                    state: dict[str, Any], steps: int) -> None:
-    """Write to a temporary file in the same folder, then rename over ``path``."""
+                    state: dict[str, Any], steps: int, env_name: str | None = None,
+                    env_options: dict[str, Any] | None = None,
+                    env_imports: tuple[str, ...] = ()) -> None:
+    """Write to a temporary file in the same folder, then rename over ``path``.
+
+    ``env_setup`` records how the env was made (the name the user gave, its options, the
+    modules imported for it), so that an evaluation makes it the same way."""
     path = Path(path)
+    setup = {"name": env_name or env, "options": dict(env_options or {}),
+             "imports": list(env_imports)}
     payload = {"format": FORMAT, "agent": agent, "env": env,
                "config": json.dumps(config, allow_nan=False),
+               "env_setup": json.dumps(setup, allow_nan=False),
                "steps": int(steps), "state": state}
     # Serialised in memory first: torch.save turns a failed write into a RuntimeError with no
     # errno, and a full disk must reach the caller as the OSError (ENOSPC) it is.
@@ -65,7 +73,26 @@ def load_checkpoint(path: str | Path, expected_agent: str | None = None) -> dict
         raise UsageError(f"checkpoint {str(path)!r} is malformed: its config is not a JSON "
                          "object")
     payload["config"] = config
+    payload["env_setup"] = _env_setup(path, payload)
     return payload
+
+
+def _env_setup(path: Path, payload: dict[str, Any]) -> dict[str, Any]:
+    """How the checkpoint's env was made; a checkpoint from before it was recorded gives
+    the env id with no options."""
+    raw = payload.get("env_setup")
+    if raw is None:
+        return {"name": payload["env"], "options": {}, "imports": []}
+    try:
+        setup = json.loads(raw) if isinstance(raw, str) else None
+    except ValueError:
+        setup = None
+    if (not isinstance(setup, dict) or not isinstance(setup.get("name"), str)
+            or not isinstance(setup.get("options"), dict)
+            or not isinstance(setup.get("imports"), list)):
+        raise UsageError(f"checkpoint {str(path)!r} is malformed: its env_setup is not a JSON "
+                         "object with name, options and imports")
+    return setup
 
 
 # What a checkpoint holds, as save_checkpoint writes it.

@@ -145,13 +145,13 @@ def apply_overrides(config: Any, overrides: Mapping[str, Any], what: str = "conf
         raise UsageError(f"bad {what}: {exc}") from None
 
 
-def parse_set_args(pairs: Iterable[str]) -> dict[str, str]:
+def parse_set_args(pairs: Iterable[str], flag: str = "--set") -> dict[str, str]:
     """``["lr=1e-3", "topology=64,64"]`` → ``{"lr": "1e-3", "topology": "64,64"}``."""
     out: dict[str, str] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key.strip():
-            raise UsageError(f"bad --set {pair!r}: expected key=value")
+            raise UsageError(f"bad {flag} {pair!r}: expected key=value")
         out[key.strip()] = value.strip()
     return out
 

@@ -32,8 +32,10 @@ def never_in_danger(obs: Any, info: dict) -> tuple[list[str], float]:
 class CostWrapper(gym.Wrapper):
     """Adds ``cost``, ``danger`` and ``margin`` to ``info`` from a danger predicate.
 
-    For third-party envs. An env that already reports ``info["cost"]`` is left alone, so
-    wrapping twice is harmless.
+    For third-party envs. An env that already reports ``info["cost"]`` keeps it (so wrapping
+    twice is harmless); where it reports no ``danger`` or ``margin`` with it, a positive cost
+    reads as danger ``["cost"]`` at margin 0 and a zero cost as no danger at margin +∞ (the
+    env says nothing of its distance to danger).
     """
 
     def __init__(self, env: gym.Env, predicate: DangerPredicate = never_in_danger):
@@ -46,6 +48,10 @@ class CostWrapper(gym.Wrapper):
             info["danger"] = list(reasons)
             info["cost"] = 1.0 if reasons else 0.0
             info["margin"] = float(margin)
+            return info
+        in_danger = float(info["cost"]) > 0.0
+        info.setdefault("danger", ["cost"] if in_danger else [])
+        info.setdefault("margin", 0.0 if in_danger else math.inf)
         return info
 
     def reset(self, **kwargs):

@@ -32,7 +32,7 @@ import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -100,6 +100,12 @@ class RunSpec:
     envs: int = 1  # copies of the env stepped together (safedrl.vector)
     device: str = "cpu"  # where the agent's networks and updates run: cpu, cuda[:N] or auto
     vector: str = "sync"  # how its envs step: in this process ("sync") or a subprocess each
+    # The env's options as the user set them (typed; env_maker applies them, and they are
+    # recorded in config.json and the checkpoint), the modules imported to register the env,
+    # and the options as keywords of the env's own vector env (``vector="native"``).
+    env_options: dict[str, Any] = field(default_factory=dict)
+    env_imports: tuple[str, ...] = ()
+    vector_kwargs: dict[str, Any] = field(default_factory=dict)
 
     def make_env(self) -> gym.Env:
         """One env of this run: shielded by the backup controller when the config says so."""
@@ -209,7 +215,9 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                 eval_every: int | None = None, eval_episodes: int = 10,
                 progress: bool = True, tensorboard: bool = True, envs: int = 1,
                 device: str = "cpu", vector: str = "auto",
-                *, env_maker: EnvMaker, backup_maker: BackupMaker | None = None) -> RunSpec:
+                *, env_maker: EnvMaker, backup_maker: BackupMaker | None = None,
+                env_options: dict[str, Any] | None = None, env_imports: tuple[str, ...] = (),
+                vector_kwargs: dict[str, Any] | None = None) -> RunSpec:
     """Check every input of a run and choose its folder; raises UsageError on bad input."""
     if steps <= 0:
         raise UsageError(f"--steps must be a positive number of env steps, got {steps}")
@@ -276,7 +284,8 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     return RunSpec(agent, env, env_id, steps, seed, config, preset, run_dir, every,
                    eval_episodes, env_maker, progress=progress, tensorboard=tensorboard,
                    threshold=threshold, backup_maker=backup_maker, envs=envs, device=device,
-                   vector=vector)
+                   vector=vector, env_options=dict(env_options or {}),
+                   env_imports=tuple(env_imports), vector_kwargs=dict(vector_kwargs or {}))
 
 
 @dataclass
@@ -361,7 +370,9 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     run_dir.mkdir(parents=True, exist_ok=True)
     config_dict = config_to_dict(spec.config)
     (run_dir / "config.json").write_text(to_json({
-        "agent": spec.agent, "env": spec.env, "env_id": spec.env_id, "seed": spec.seed,
+        "agent": spec.agent, "env": spec.env, "env_id": spec.env_id,
+        "env_options": spec.env_options, "env_imports": list(spec.env_imports),
+        "seed": spec.seed,
         "steps": spec.steps, "envs": spec.envs, "vector": spec.vector, "device": spec.device,
         "preset": spec.preset,
         "eval_every": spec.eval_every,
@@ -371,7 +382,8 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
         "kernels": kernel_record()}, indent=2) + "\n")
 
     # The run's envs (one by default) step together; evaluation has an env of its own.
-    env = make_vector_env(spec.make_env, spec.envs, spec.vector, spec.env_id)
+    env = make_vector_env(spec.make_env, spec.envs, spec.vector, spec.env_id,
+                          spec.vector_kwargs)
     eval_env = spec.make_env()
     agent = AGENTS[spec.agent](env.single_observation_space, env.single_action_space,
                                spec.config, spec.seed, device=spec.device)
@@ -409,7 +421,9 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     def checkpoint() -> None:
         nonlocal checkpoint_step
         save_checkpoint(run_dir / "checkpoint.pt", agent=spec.agent, env=spec.env_id,
-                        config=config_dict, state=agent.state_dict(), steps=step)
+                        config=config_dict, state=agent.state_dict(), steps=step,
+                        env_name=spec.env, env_options=spec.env_options,
+                        env_imports=spec.env_imports)
         checkpoint_step = step
 
     def do_eval() -> None:

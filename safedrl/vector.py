@@ -101,15 +101,18 @@ class _InSubprocess:
 
 
 def make_vector_env(make_one: Callable[[], gym.Env], n: int, mode: str = "async",
-                    env_id: str | None = None) -> VectorEnv:
+                    env_id: str | None = None,
+                    native_kwargs: dict[str, Any] | None = None) -> VectorEnv:
     """``n`` copies of ``make_one()``: in this process for one or with ``mode="sync"``, a
-    subprocess each with ``"async"``; with ``"native"``, env ``env_id``'s own vector env."""
+    subprocess each with ``"async"``; with ``"native"``, env ``env_id``'s own vector env,
+    made with ``native_kwargs`` (the env's options, as ``make_one`` applies them)."""
     if n < 1:
         raise ValueError(f"a vector env needs at least one env, got {n}")
     if mode == "native":
         if not native_vector(env_id):
             raise ValueError(f"{env_id!r} has no vector entry point")
-        env = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point")
+        env = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point",
+                           **dict(native_kwargs or {}))
         if env.metadata.get("autoreset_mode") != AutoresetMode.SAME_STEP:
             raise ValueError(f"{env_id}'s vector env must reset in the same step "
                              "(gymnasium's AutoresetMode.SAME_STEP)")

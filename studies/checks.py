@@ -88,12 +88,12 @@ def _points(space: tuple[Param, ...]) -> Iterator[dict[str, Any]]:
 
 def _check_env(defn: StudyDef, shields: set[str]) -> None:
     from envs import resolve_env_id
-    from safedrl.app.bind import make_controller, make_env
+    from safedrl.app.bind import env_maker, make_controller
 
     try:
-        env = make_env(defn.env)
-    except UsageError:
-        raise
+        env = env_maker(defn.env, defn.env_options, defn.imports)(defn.env)
+    except UsageError as exc:
+        raise UsageError(f"study file {str(defn.path)!r}: {exc}") from None
     except Exception as exc:  # a gymnasium id whose package is missing, a broken env …
         first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(
             exc).__name__
@@ -102,7 +102,7 @@ def _check_env(defn: StudyDef, shields: set[str]) -> None:
         problem = AGENTS[defn.agent].unsupported(env.observation_space, env.action_space)
         if problem:
             raise UsageError(f"study file {str(defn.path)!r}: {problem} (env {defn.env})")
-        env_id = resolve_env_id(defn.env)
+        env_id = resolve_env_id(defn.env, defn.imports)
         for shield in sorted(shields):
             try:  # the backup each of the trial's runs would make, with its default options
                 make_controller(shield, env_id, env.unwrapped)

@@ -16,6 +16,11 @@
     eval_every = 1000      # env steps between them (default steps/20); the pruner sees each
     certify_episodes = 100 # episodes of the final evaluation that gives value, cost and bound
 
+    imports = []           # modules to import first, for env ids a package registers on import
+
+    [env]                  # env options, as --env-set gives them (checked against the env)
+    obs_noise = 0.05
+
     [fixed]                # agent config fields held fixed over the study
     target_update_interval = 1
 
@@ -52,7 +57,7 @@ SAMPLERS = ("grid", "tpe", "random")
 PRUNERS = ("none", "median", "hyperband")
 
 STUDY_KEYS = {"agent", "env", "steps", "seeds", "envs", "vector", "device", "sampler", "pruner",
-              "trials", "epsilon",
+              "trials", "epsilon", "imports",
               "eval_episodes", "eval_every", "certify_episodes", "description"}
 
 
@@ -87,6 +92,8 @@ class StudyDef:
     description: str = ""
     fixed: dict[str, Any] = field(default_factory=dict)
     space: tuple[Param, ...] = ()
+    env_options: dict[str, Any] = field(default_factory=dict)  # the [env] table, typed
+    imports: tuple[str, ...] = ()  # modules imported to register the env
 
     @property
     def grid(self) -> dict[str, list[Any]]:
@@ -158,10 +165,10 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
         raise UsageError(f"study file {str(path)!r} not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise _fail(path, f"not valid TOML: {exc}") from None
-    unknown_tables = set(data) - {"study", "fixed", "space"}
+    unknown_tables = set(data) - {"study", "fixed", "space", "env"}
     if unknown_tables:
-        raise _fail(path, f"unknown table(s) {sorted(unknown_tables)}; allowed: study, fixed, "
-                          "space")
+        raise _fail(path, f"unknown table(s) {sorted(unknown_tables)}; allowed: study, env, "
+                          "fixed, space")
     study = _table(path, data, "study")
     study.update({k: v for k, v in (overrides or {}).items() if v is not None})
     unknown = set(study) - STUDY_KEYS
@@ -174,6 +181,9 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
     for key in ("agent", "env", "sampler", "pruner", "description", "device", "vector"):
         if key in study and not isinstance(study[key], str):
             raise _fail(path, f"[study] {key} must be a string, got {study[key]!r}")
+    imports = study.get("imports", [])
+    if not isinstance(imports, list) or not all(isinstance(m, str) and m for m in imports):
+        raise _fail(path, f"[study] imports must be a list of module names, got {imports!r}")
     agent = study["agent"]
     if agent not in AGENTS:
         raise UsageError(f"unknown agent {agent!r}; allowed: {', '.join(AGENTS)}")
@@ -235,11 +245,25 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
                     trials=study.get("trials", 0), epsilon=float(epsilon),
                     eval_episodes=study.get("eval_episodes", 10),
                     certify_episodes=study.get("certify_episodes", 100),
-                    description=study.get("description", ""), fixed=fixed, space=tuple(space))
+                    description=study.get("description", ""), fixed=fixed, space=tuple(space),
+                    env_options=_env_options(path, study["env"], _table(path, data, "env"),
+                                             tuple(imports)),
+                    imports=tuple(imports))
     from studies.checks import check_runnable
 
     check_runnable(defn)
     return defn
+
+
+def _env_options(path: Path, env: str, raw: dict[str, Any],
+                 imports: tuple[str, ...]) -> dict[str, Any]:
+    """The [env] table checked and typed against the env, as --env-set is."""
+    from envs import EnvMaker
+
+    try:
+        return EnvMaker(imports, raw).checked(env)
+    except UsageError as exc:
+        raise _fail(path, f"[env]: {exc}") from None
 
 
 def _param(path: Path, agent: str, fields: dict[str, Any], sampler: str, name: str,

@@ -134,7 +134,8 @@ def make_objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, a
             spec = prepare_run(defn.agent, defn.env, defn.steps, index, overrides=overrides,
                                out=out, eval_every=defn.eval_every,
                                eval_episodes=defn.eval_episodes, progress=progress,
-                               envs=defn.envs, device=defn.device, vector=defn.vector)
+                               envs=defn.envs, device=defn.device, vector=defn.vector,
+                               env_options=defn.env_options, imports=defn.imports)
             # Certified on enough episodes for the bound to mean something (0 violations in
             # 59 episodes are needed to show P(violation) <= 0.05), as compare certifies.
             job = TrainJob(defn.agent, spec, defn.certify_episodes, CERTIFY_SEED, defn.epsilon,

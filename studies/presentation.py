@@ -146,6 +146,8 @@ def study_note(study: optuna.Study, defn: StudyDef) -> str:
              f"- definition: `{defn.path}`",
              f"- agent `{defn.agent}` on `{defn.env}`, {defn.steps:,} steps × {defn.seeds} "
              f"seed(s) per trial, sampler {defn.sampler}, pruner {defn.pruner}",
+             f"- env options: {defn.env_options or 'none'}"
+             + (f" (after importing {', '.join(defn.imports)})" if defn.imports else ""),
              f"- fixed: {defn.fixed or 'nothing'}",
              "- space: " + "; ".join(
                  f"{p.name} ∈ {list(p.values)}" if p.values is not None else

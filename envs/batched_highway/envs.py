@@ -188,12 +188,24 @@ class BatchedHighwayEnv(gym.Env):
         return self._mirror.show(self._episode).road_state()
 
 
-def make_discrete(**kwargs: Any) -> BatchedHighwayEnv:
-    return BatchedHighwayEnv(continuous=False, **kwargs)
+def _default_config() -> dict[str, Any]:
+    """The highway-env settings the engine models, at the ``highway`` world's values (what
+    ``--env-set`` lists for these envs)."""
+    return Scenario().highway_env_config()
 
 
-def make_continuous(**kwargs: Any) -> BatchedHighwayEnv:
-    return BatchedHighwayEnv(continuous=True, **kwargs)
+# Explicit signatures: envs/options.py reads an env's options from its entry point's.
+def make_discrete(config: dict[str, Any] | None = None, headway_s: float = DEFAULT_HEADWAY_S,
+                  render_mode: str | None = None) -> BatchedHighwayEnv:
+    return BatchedHighwayEnv(False, config, headway_s, render_mode)
+
+
+def make_continuous(config: dict[str, Any] | None = None, headway_s: float = DEFAULT_HEADWAY_S,
+                    render_mode: str | None = None) -> BatchedHighwayEnv:
+    return BatchedHighwayEnv(True, config, headway_s, render_mode)
+
+
+make_discrete.default_config = make_continuous.default_config = _default_config  # type: ignore[attr-defined]
 
 
 def make_discrete_vector(num_envs: int = 1, **kwargs: Any) -> BatchedHighwayVectorEnv:

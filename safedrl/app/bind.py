@@ -3,22 +3,39 @@ controllers: every caller that needs aliases and shields gets them from here."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 from controllers import make_controller
-from envs import make_env
+from envs import EnvMaker, make_env, resolve_env_id
+from envs.options import MAX_EPISODE_STEPS, make_kwargs
 from safedrl import training
 from safedrl.training import RunSpec
 
 
+def env_maker(env: str, env_options: Mapping[str, Any] | None = None,
+              imports: Iterable[str] = ()) -> EnvMaker:
+    """The env maker for env ``env`` with ``env_options`` (strings or typed values) checked
+    and typed, and ``imports`` imported first; a UsageError on a bad name or option."""
+    maker = EnvMaker(tuple(imports), dict(env_options or {}))
+    return EnvMaker(maker.imports, maker.checked(env))
+
+
 def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                 overrides: dict[str, Any] | None = None, preset: str | None = None,
-                out: str | Path | None = None, **options: Any) -> RunSpec:
-    """:func:`safedrl.training.prepare_run` with the worlds' envs and the controllers'
-    backups; the other keywords (``runs_root``, ``eval_every`` …) pass through."""
+                out: str | Path | None = None, *, env_options: Mapping[str, Any] | None = None,
+                imports: Iterable[str] = (), **options: Any) -> RunSpec:
+    """:func:`safedrl.training.prepare_run` with the worlds' envs (``env_options`` and
+    ``imports`` as ``--env-set`` and ``--import`` give them) and the controllers' backups; the
+    other keywords (``runs_root``, ``eval_every`` …) pass through."""
+    maker = env_maker(env, env_options, imports)
+    native = make_kwargs(resolve_env_id(env, maker.imports), maker.options)
+    native.pop(MAX_EPISODE_STEPS, None)
     return training.prepare_run(agent, env, steps, seed, overrides, preset, out,
-                                env_maker=make_env, backup_maker=make_controller, **options)
+                                env_maker=maker, backup_maker=make_controller,
+                                env_options=dict(maker.options), env_imports=maker.imports,
+                                vector_kwargs=native, **options)
 
 
-__all__ = ["make_controller", "make_env", "prepare_run"]
+__all__ = ["env_maker", "make_controller", "make_env", "prepare_run"]

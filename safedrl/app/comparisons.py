@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from envs import alias_of, resolve_env_id
-from safedrl.app.bind import make_env, prepare_run
+from safedrl.app.bind import env_maker, prepare_run
 from safedrl.app.deciders import DeciderOnItsEnv, decider_kind, deployed_env, load_decider
 from safedrl.comparison import (
     SeedOutcome,
@@ -95,7 +95,8 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
             thresholds: Sequence[float] | None = None, epsilon: float = DEFAULT_EPSILON,
             eval_every: int | None = None, eval_episodes: int = 10,
             out: str | Path | None = None, progress: bool = True,
-            log: Log = _stderr) -> Comparison:
+            log: Log = _stderr, env_options: Mapping[str, Any] | None = None,
+            imports: Sequence[str] = ()) -> Comparison:
     """Train the agents among ``deciders`` (``train_steps`` each, seeds ``seed … seed+seeds-1``,
     in up to ``workers`` processes, each stepping ``envs`` envs), evaluate every decider on
     ``episodes`` episodes (episode i reset with ``seed + i``), and write compare.csv/.md/.json/.png
@@ -104,7 +105,9 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
     Every certification's episodes are spread over ``eval_envs`` processes (default
     ``envs``), the same episodes either way.
     ``options`` maps a decider to its config fields (an agent's) or options (a controller's);
-    ``presets`` an agent to its preset. Every input is checked before any work: a bad one raises
+    ``presets`` an agent to its preset. ``env_options`` (``--env-set``) and ``imports``
+    (``--import``) make the one env every decider meets, checkpoints included (whatever options
+    they were trained with). Every input is checked before any work: a bad one raises
     :class:`UsageError`. ``log`` receives warnings, and progress when ``progress`` is true.
     """
     tokens = list(deciders)
@@ -123,7 +126,8 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
     check_seed(seed)
     check_seed(seed + seeds - 1, "--seed + --seeds - 1 (the last training seed)")
     check_epsilon(epsilon)
-    env_id = resolve_env_id(env)
+    env_id = resolve_env_id(env, imports)
+    maker = env_maker(env, env_options, imports)
     to_train = [t for t in tokens if decider_kind(t)[0] == "agent"]
     if to_train and (train_steps is None or train_steps <= 0):
         raise UsageError(f"--train-steps must be a positive budget to train "
@@ -154,10 +158,11 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
         spec = prepare_run(a, env, train_steps, seed, per_decider[a], presets.get(a),
                            folder / "runs" / a / f"seed{seed}", eval_every=eval_every,
                            eval_episodes=eval_episodes, progress=progress and not parallel,
-                           envs=envs, device=device, vector=vector)
+                           envs=envs, device=device, vector=vector,
+                           env_options=maker.options, imports=maker.imports)
         jobs += [TrainJob(a, replace(spec, seed=s, run_dir=folder / "runs" / a / f"seed{s}"),
                           episodes, seed, epsilon, eval_envs) for s in train_seeds]
-    world = make_env(env)
+    world = maker(env)
     try:
         # Built now so that a bad controller, option or checkpoint fails before any training.
         fixed = {t: load_decider(t, env, world, per_decider[t])
@@ -194,7 +199,8 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
         for token, (decider, extra) in fixed.items():
             outcome = evaluate_fixed(token, decider, deployed_env(world, decider, env), episodes,
                                      seed, env, extra,
-                                     DeciderOnItsEnv(token, env, per_decider[token]), eval_envs)
+                                     DeciderOnItsEnv(token, env, per_decider[token], maker),
+                                     eval_envs)
             if "checkpoint" in extra:
                 metrics = Path(extra["checkpoint"]).parent / "metrics.csv"
                 if metrics.is_file():
@@ -214,6 +220,9 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
 
         title = _title(env, episodes, seed, train_steps if to_train else None, train_seeds)
         notes = _notes(workers, parallel)
+        if maker.options:
+            notes.append("Env options (--env-set), for every decider: " + ", ".join(
+                f"{k}={v}" for k, v in maker.options.items()) + ".")
         result = Comparison(title, rows, notes, folder, outcomes=outcomes)
         _write(result, tokens, thresholds, epsilon)
         return result

@@ -11,10 +11,10 @@ from typing import Any, Literal
 import gymnasium as gym
 
 from controllers import CONTROLLERS, GENERIC, is_controller
-from envs import resolve_env_id
+from envs import EnvMaker, resolve_env_id
 from safedrl.agents import AGENTS
-from safedrl.app.bind import make_controller, make_env
-from safedrl.checkpoint import load_agent
+from safedrl.app.bind import make_controller
+from safedrl.checkpoint import load_agent, load_checkpoint
 from safedrl.errors import UsageError
 from safedrl.shield import deploy
 
@@ -61,6 +61,16 @@ def load_decider(token: str, env_name: str, env: gym.Env,
                    "checkpoint": str(path)}
 
 
+def trained_env_setup(token: str) -> dict[str, Any] | None:
+    """How a checkpoint's env was made in training (name, options, imports), or None for a
+    decider that is not a checkpoint."""
+    kind, agent_name, path = decider_kind(token)
+    if kind != "checkpoint":
+        return None
+    assert path is not None
+    return load_checkpoint(path, agent_name)["env_setup"]
+
+
 def deployed_env(env: gym.Env, decider: Any, env_name: str) -> gym.Env:
     """The env as the decider is deployed on it: behind its shield if its config has one."""
     return deploy(env, getattr(decider, "config", None), resolve_env_id(env_name),
@@ -76,8 +86,9 @@ class DeciderOnItsEnv:
     token: str
     env_name: str
     options: Mapping[str, Any] = field(default_factory=dict)
+    make: EnvMaker = field(default_factory=EnvMaker)  # the env's imports and options
 
     def __call__(self) -> tuple[Any, gym.Env]:
-        env = make_env(self.env_name)
+        env = self.make(self.env_name)
         decider, _ = load_decider(self.token, self.env_name, env, self.options)
         return decider, deployed_env(env, decider, self.env_name)

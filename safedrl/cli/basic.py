@@ -7,12 +7,16 @@ import math
 import sys
 import textwrap
 
-from safedrl.cli.common import add_training_options, count, overrides
+from safedrl.cli.common import add_env_options, add_training_options, count, env_sets, overrides
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
-    sub.add_parser("list", help="envs, agents, controllers and studies").set_defaults(
-        func=cmd_list)
+    lst = sub.add_parser("list", help="envs, agents, controllers and studies")
+    lst.add_argument("--env", help="list this env's options (for --env-set) with their "
+                     "defaults instead")
+    lst.add_argument("--import", dest="imports", action="append", default=[],
+                     metavar="MODULE", help="import MODULE first (with --env)")
+    lst.set_defaults(func=cmd_list)
 
     t = sub.add_parser("train", help="train an agent on an env")
     t.add_argument("agent")
@@ -20,6 +24,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--steps", type=count, required=True, help="env steps budget")
     t.add_argument("--seed", type=int, default=0)
     add_training_options(t, "--steps")
+    add_env_options(t)
     t.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override an agent config field (repeatable)")
     t.add_argument("--preset", help="a named preset of the agent's config, applied before --set")
@@ -44,12 +49,23 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="an option of the controller, e.g. horizon=30 solver=ipopt for mpc "
                    "(repeatable)")
+    add_env_options(e)
     e.add_argument("--json", action="store_true", help="one JSON object on stdout")
     e.set_defaults(func=cmd_eval)
 
 
 def cmd_list(args: argparse.Namespace) -> int:
     import gymnasium as gym
+
+    if args.env:
+        from envs import resolve_env_id
+        from envs.options import describe_options
+
+        env_id = resolve_env_id(args.env, args.imports)
+        print(f"options of {args.env} ({env_id}) for --env-set, with their defaults:")
+        for line in describe_options(env_id).splitlines():
+            print(f"  {line}")
+        return 0
 
     from controllers import CONTROLLERS, controller_options
     from envs import ENVS
@@ -61,7 +77,8 @@ def cmd_list(args: argparse.Namespace) -> int:
     id_w = max(len(env_id) for env_id, _, _ in ENVS.values())
     for alias, (env_id, _, _) in ENVS.items():
         print(f"  {alias:<{alias_w}} {env_id:<{id_w}} {gym.spec(env_id).reward_threshold}")
-    print("  … or any registered gymnasium id")
+    print("  … or any registered gymnasium id, MODULE:ID for one a package registers on "
+          "import (or --import MODULE); `safedrl list --env ENV` lists an env's options")
     print("agents:")
     for name, cls in AGENTS.items():
         presets = f"  presets: {', '.join(cls.presets)}" if cls.presets else ""
@@ -93,7 +110,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                        args.preset, args.out, eval_every=args.eval_every,
                        eval_episodes=args.eval_episodes, progress=not args.quiet,
                        tensorboard=not args.no_tensorboard, envs=args.envs,
-                       device=args.device, vector=args.vector)
+                       device=args.device, vector=args.vector,
+                       env_options=env_sets(args.env_sets), imports=args.imports)
     result = train(spec)
     final = result.summary["final_eval"] or {}
     conv = result.summary["interactions_to_convergence"]
@@ -116,7 +134,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     check_epsilon(args.epsilon)
     result = evaluate_decider(args.decider, args.env, args.episodes, args.seed,
-                              overrides(args.sets), args.envs)
+                              overrides(args.sets), args.envs, env_options=env_sets(args.env_sets),
+                              imports=args.imports)
     summary = result.summary(args.epsilon)
     if args.json:
         print(to_json(summary))

@@ -37,6 +37,26 @@ def overrides(sets: list[str]) -> dict[str, str]:
     return parse_set_args(sets)
 
 
+def env_sets(pairs: list[str]) -> dict[str, str]:
+    """``--env-set`` pairs as a dict (their values are typed against the env later)."""
+    from safedrl.config import parse_set_args
+
+    return parse_set_args(pairs, flag="--env-set")
+
+
+def add_env_options(parser: argparse.ArgumentParser) -> None:
+    """--env-set and --import, which every command that names an env takes alike."""
+    parser.add_argument("--env-set", dest="env_sets", action="append", default=[],
+                        metavar="KEY=VALUE",
+                        help="an option of the env, typed and checked against it, e.g. "
+                        "obs_noise=0.05 for drone or vehicles_count=30 for highway "
+                        "(repeatable; a wrong key lists the env's options)")
+    parser.add_argument("--import", dest="imports", action="append", default=[],
+                        metavar="MODULE",
+                        help="import MODULE first, for env ids a package registers on import "
+                        "(repeatable); MODULE:ENV_ID as the env name does the same")
+
+
 def check_seed(seed: int, flag: str = "--seed") -> None:
     # Imported when called: safedrl.training imports torch, which building the parser must
     # not (--reproducible pins the kernels before torch loads).

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from safedrl.cli.common import add_training_options, count, float_list
+from safedrl.cli.common import add_env_options, add_training_options, count, env_sets, float_list
 from safedrl.errors import UsageError
 
 
@@ -37,6 +37,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="training seeds per agent: seed, seed+1, …, seed+K-1 (default 1); "
                    "violations are summed over them, and the bound is the worst seed's")
     add_training_options(c, "--train-steps")
+    add_env_options(c)
     c.add_argument("--eval-envs", type=count, metavar="N",
                    help="processes each certification's episodes are spread over (default "
                    "--envs); the episodes and their results are the same")
@@ -88,7 +89,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     result = compare(args.env, tokens, episodes=args.episodes, seed=args.seed,
                      train_steps=args.train_steps, seeds=args.seeds, workers=args.workers,
                      envs=args.envs, eval_envs=args.eval_envs, device=args.device,
-                     vector=args.vector,
+                     vector=args.vector, env_options=env_sets(args.env_sets),
+                     imports=args.imports,
                      options=options, presets=presets, thresholds=args.thresholds or None,
                      epsilon=args.epsilon, eval_every=args.eval_every,
                      eval_episodes=args.eval_episodes, out=args.out, progress=not args.quiet)
