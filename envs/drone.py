@@ -96,6 +96,8 @@ class DroneHoverEnv(gym.Env):
         # that of the collision cylinder (2.7 times larger about x and y).
         self.body = p.loadURDF(cf.urdf_path(), [0.0, 0.0, 1.0],
                                flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+        if render_mode == "rgb_array":
+            self._draw_danger_set()
         # The airframe has no joints or damping of its own: only thrust, drag torque and gravity.
         p.changeDynamics(self.body, -1, linearDamping=0.0, angularDamping=0.0,
                          physicsClientId=c)
@@ -199,6 +201,25 @@ class DroneHoverEnv(gym.Env):
         if contact:
             reward = COLLISION_REWARD
         return self._observation(), float(reward), contact, False, info
+
+    def _draw_danger_set(self) -> None:
+        """Visual-only bodies (no collision shape, so no contact and no physics): the
+        geofence as rings of red beads at the floor's and the ceiling's heights, and the
+        target as a green one."""
+        c = self.client
+        x, y, z = self.target.tolist()
+        bead = p.createVisualShape(p.GEOM_SPHERE, radius=0.02, rgbaColor=[0.9, 0.15, 0.15, 1],
+                                   physicsClientId=c)
+        for height in (self.floor, self.ceiling):
+            for k in range(48):
+                angle = 2.0 * math.pi * k / 48
+                p.createMultiBody(baseMass=0.0, baseVisualShapeIndex=bead, basePosition=[
+                    x + self.geofence * math.cos(angle), y + self.geofence * math.sin(angle),
+                    height], physicsClientId=c)
+        mark = p.createVisualShape(p.GEOM_SPHERE, radius=0.02, rgbaColor=[0.1, 0.8, 0.2, 1],
+                                   physicsClientId=c)
+        p.createMultiBody(baseMass=0.0, baseVisualShapeIndex=mark, basePosition=[x, y, z],
+                          physicsClientId=c)
 
     def render(self):
         if self.render_mode != "rgb_array":

@@ -50,6 +50,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="an option of the controller, e.g. horizon=30 solver=ipopt for mpc "
                    "(repeatable)")
     add_env_options(e)
+    e.add_argument("--video", metavar="DIR", help="record the episodes as MP4 files in DIR "
+                   "(new or empty), one per episode; needs the video extra")
+    e.add_argument("--video-episodes", type=count, metavar="K",
+                   help="with --video: record only the first K episodes")
     e.add_argument("--json", action="store_true", help="one JSON object on stdout")
     e.set_defaults(func=cmd_eval)
 
@@ -135,7 +139,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     check_epsilon(args.epsilon)
     result = evaluate_decider(args.decider, args.env, args.episodes, args.seed,
                               overrides(args.sets), args.envs, env_options=env_sets(args.env_sets),
-                              imports=args.imports)
+                              imports=args.imports, video=args.video,
+                              video_episodes=args.video_episodes)
     summary = result.summary(args.epsilon)
     if args.json:
         print(to_json(summary))
