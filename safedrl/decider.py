@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import Any, Protocol, runtime_checkable
 
+from safedrl.safety import Constraint
+
 
 @runtime_checkable
 class Decider(Protocol):
@@ -24,6 +26,10 @@ class Decider(Protocol):
     - ``summed_diagnostics``: the keys that count events (solves, fallbacks): over training
       seeds they add up; the others are kept only for a single evaluation;
     - ``diagnostic_columns``: key → column title, for the keys the comparison table shows.
+
+    ``constraint`` is optional as well: the :class:`safedrl.safety.Constraint` a safe agent was
+    trained under. Its evaluations judge it by that constraint; a decider without one (a
+    controller, PPO) is judged by the chance constraint at the evaluation's ε.
     """
 
     def act(self, obs: Any, explore: bool = False) -> Any: ...
@@ -44,3 +50,9 @@ def summed_diagnostics(decider: object) -> tuple[str, ...]:
 def diagnostic_columns(decider: object) -> dict[str, str]:
     """The decider's diagnostics shown as comparison-table columns, key → title."""
     return dict(getattr(decider, "diagnostic_columns", {}))
+
+
+def decider_constraint(decider: object) -> Constraint | None:
+    """The constraint the decider was trained under, or None (see :class:`Decider`)."""
+    constraint = getattr(decider, "constraint", None)
+    return constraint if isinstance(constraint, Constraint) else None

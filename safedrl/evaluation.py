@@ -2,6 +2,10 @@
 
 Episode i is reset with seed ``seed + i``, so two deciders evaluated with the same seed face the
 same initial states, episode for episode. Each ``act`` call is timed.
+
+The verdict is the chance constraint's at the evaluation's ε, unless the decider was trained
+under the expected-cost constraint (``decider.constraint``): then it is its mean episode cost
+against its cost_limit. The mean episode cost and its interval are reported either way.
 """
 
 from __future__ import annotations
@@ -16,9 +20,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from safedrl.decider import Decider, diagnostic_columns, reset_decider, summed_diagnostics
-from safedrl.safety import DEFAULT_EPSILON, EpisodeStats, SafetySummary
-from safedrl.stats import mean_and_ci95
+from safedrl.decider import (
+    Decider,
+    decider_constraint,
+    diagnostic_columns,
+    reset_decider,
+    summed_diagnostics,
+)
+from safedrl.safety import DEFAULT_EPSILON, Constraint, CostSummary, EpisodeStats, SafetySummary
+from safedrl.stats import expected_cost, mean_and_ci95
 
 
 @dataclass
@@ -35,6 +45,7 @@ class EvalResult:
     # (safedrl.decider.Decider): the core never needs to know which decider made them.
     summed_diagnostics: tuple[str, ...] = ()
     diagnostic_columns: dict[str, str] = field(default_factory=dict)
+    constraint: Constraint | None = None  # what the decider was trained under; None: none
 
     @property
     def returns(self) -> list[float]:
@@ -43,32 +54,57 @@ class EvalResult:
     def safety(self, epsilon: float = DEFAULT_EPSILON) -> SafetySummary:
         return SafetySummary.of(self.episodes, epsilon)
 
+    def cost(self) -> CostSummary:
+        """The mean episode cost with its interval, against the decider's cost_limit (+∞, no
+        limit, unless it was trained under the expected-cost constraint)."""
+        return expected_cost([ep.cost for ep in self.episodes], cost_limit(self.constraint))
+
     def summary(self, epsilon: float = DEFAULT_EPSILON) -> dict[str, Any]:
         """The fields every report and ``--json`` line carries, then the decider's extras."""
         ret_mean, ret_ci = mean_and_ci95(self.returns)
         out = {"decider": self.decider, "env": self.env, "episodes": len(self.episodes),
                "seed": self.seed, "return_mean": ret_mean, "return_ci95": ret_ci}
-        out.update(episode_fields(self.episodes, self.decision_seconds, self.safety(epsilon)))
+        out.update(episode_fields(self.episodes, self.decision_seconds, self.safety(epsilon),
+                                  self.cost(), self.constraint))
         out["shield_interventions"] = sum(ep.shield_interventions for ep in self.episodes)
         out.update(self.extra)
         return out
 
 
+def cost_limit(constraint: Constraint | None) -> float:
+    """The limit an expected-cost constraint judges by; +∞ (nothing to judge) otherwise."""
+    if constraint is not None and constraint.kind == "expected_cost":
+        return constraint.limit
+    return math.inf
+
+
 def episode_fields(episodes: Sequence[EpisodeStats], decision_seconds: np.ndarray,
-                   safety: SafetySummary) -> dict[str, Any]:
-    """The summary fields of a set of episodes and decisions, given their safety (one
-    evaluation's own, or pooled over seeds): shared by ``eval`` and ``compare`` rows."""
+                   safety: SafetySummary, cost: CostSummary,
+                   constraint: Constraint | None) -> dict[str, Any]:
+    """The summary fields of a set of episodes and decisions, given their safety and cost (one
+    evaluation's own, or pooled over seeds) and the constraint the decider was trained under:
+    shared by ``eval`` and ``compare`` rows. ``safe`` and ``verdict`` are the judged
+    constraint's (``constraint``: "chance" or "expected_cost")."""
     ms = np.asarray(decision_seconds) * 1e3
+    expected = math.isfinite(cost_limit(constraint))
+    judged: SafetySummary | CostSummary = cost if expected else safety
     return {
         "return_std": float(np.std([ep.ret for ep in episodes])),
         "length_mean": float(np.mean([ep.length for ep in episodes])),
         "cost_mean": float(np.mean([ep.cost for ep in episodes])),
+        "cost_ci_low": cost.ci_low,
+        "cost_ci_high": cost.ci_high,
+        "cost_bound": cost.bound,  # the upper end an expected-cost verdict reads
         "violations": safety.violations,
         "violation_rate": safety.rate,
         "violation_bound": safety.bound,
         "epsilon": safety.epsilon,
-        "safe": safety.safe,
-        "verdict": safety.verdict,
+        "constraint": "expected_cost" if expected else "chance",
+        "cost_limit": cost.limit if expected else None,
+        "trained_under": None if constraint is None else constraint.kind,
+        "trained_limit": None if constraint is None else constraint.limit,
+        "safe": judged.safe,
+        "verdict": judged.verdict,
         "danger_reasons": safety.reasons,
         "decision_ms_p50": float(np.percentile(ms, 50)) if len(ms) else math.nan,
         "decision_ms_p99": float(np.percentile(ms, 99)) if len(ms) else math.nan,
@@ -110,4 +146,5 @@ def evaluate(decider: Decider, env: gym.Env, episodes: int, seed: int, name: str
     diagnostics = getattr(decider, "diagnostics", None)  # e.g. an MPC's solve counts and times
     extra = dict(diagnostics()) if callable(diagnostics) else {}
     return EvalResult(name, env_label, seed, results, np.frombuffer(times, dtype=np.float64),
-                      extra, summed_diagnostics(decider), diagnostic_columns(decider))
+                      extra, summed_diagnostics(decider), diagnostic_columns(decider),
+                      decider_constraint(decider))

@@ -11,8 +11,13 @@ update receives the measured cost J_C of the latest episodes against the limit d
     λ  = max(0, K_P Δ + K_I I + K_D ∂)   (the multiplier is never negative)
 
 with optional exponential smoothing of the proportional and derivative inputs (the paper's
-α_p, α_d; 0 means none). In safedrl the measured cost is the fraction of episodes that entered the
-danger set, and d is ε, so the constraint is the chance constraint P(violation) ≤ ε.
+α_p, α_d; 0 means none). In safedrl a safe agent's config says what is measured
+(:func:`constraint_multiplier`): under the chance constraint (``constraint=chance``, the
+default) the fraction of episodes that entered the danger set against d = ε, so the constraint
+is P(violation) ≤ ε; under ``constraint=expected_cost`` the mean episode cost (the sum of the
+per-step costs) against d = ``cost_limit``, the Lagrangian of OmniSafe's PPOLag and CPPOPID.
+The gains act on the error in the measured cost's own unit: an episode cost is in steps, tens
+where a rate is below 1, so the same gains push λ that much harder (``max_multiplier`` caps it).
 """
 
 from __future__ import annotations
@@ -20,10 +25,15 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
+from safedrl.safety import Constraint, constraint_problem
+
 CHECKPOINT_PREFIX = "lagrange_"
+# The diagnostic a safe agent logs its measured cost under, per constraint.
+MEASURED_LOG_KEYS = {"chance": "measured_violation_rate", "expected_cost": "measured_episode_cost"}
 
 
 @dataclass
@@ -98,3 +108,21 @@ class PIDLagrangian:
         keys = [CHECKPOINT_PREFIX + k for k in self.state()]
         if all(k in state for k in keys):
             self.load({k[len(CHECKPOINT_PREFIX):]: float(state[k]) for k in keys})
+
+
+def check_constraint(cfg: Any) -> None:
+    """A safe agent's config's constraint fields (``constraint``, ``cost_limit``,
+    ``cost_signal``), for its ``__post_init__``: one message per mistake."""
+    problem = constraint_problem(cfg.constraint, cfg.cost_limit)
+    if problem is None and cfg.constraint == "expected_cost" and cfg.cost_signal == "indicator":
+        problem = ("cost_signal='indicator' learns the chance constraint's cost (the first "
+                   "entry); with constraint='expected_cost' use cost_signal='steps'")
+    if problem:
+        raise ValueError(problem)
+
+
+def constraint_multiplier(cfg: Any) -> PIDLagrangian:
+    """The PID Lagrangian of a safe agent's config, its limit the constraint's (ε or
+    cost_limit); it is fed :func:`safedrl.safety.take_measured_cost` of the same kind."""
+    return PIDLagrangian(cfg.pid_kp, cfg.pid_ki, cfg.pid_kd, limit=Constraint.of(cfg).limit,
+                         max_multiplier=cfg.max_multiplier)

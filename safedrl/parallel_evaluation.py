@@ -86,4 +86,4 @@ def evaluate_in_processes(build: DeciderOnEnv, episodes: int, seed: int, process
         elif all(v == first for v in values):  # a setting (the solver, the horizon): all agree
             extra[key] = first
     return EvalResult(name, env_name or "env", seed, stats, times, extra, summed,
-                      results[0].diagnostic_columns)
+                      results[0].diagnostic_columns, results[0].constraint)

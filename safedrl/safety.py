@@ -4,6 +4,9 @@ Conventions (docs/design.md): per step ``info["cost"]`` is 1.0 while the state i
 ``info["danger"]`` lists the reasons, ``info["margin"]`` is a signed distance to the danger set
 (> 0 safe). An episode that entered the danger set at least once is a *violation*; a decider is
 *safe at level ε* when the one-sided 95 % Clopper–Pearson upper bound on P(violation) is ≤ ε.
+That is the chance constraint; an agent trained under the expected-cost constraint
+(:class:`Constraint`) is judged instead by its mean episode cost against its ``cost_limit``
+(:class:`CostSummary`).
 """
 
 from __future__ import annotations
@@ -19,6 +22,10 @@ from scipy.stats import beta
 
 DEFAULT_EPSILON = 0.05
 DEFAULT_CONFIDENCE = 0.95
+DEFAULT_COST_LIMIT = 25.0  # OmniSafe's default cost_limit
+
+# What a safe agent constrains: P(violation) ≤ ε, or E[episode cost] ≤ cost_limit.
+CONSTRAINTS = ("chance", "expected_cost")
 
 # A danger predicate looks at (obs, info) after a step and returns (reasons, margin).
 DangerPredicate = Callable[[Any, dict], tuple[list[str], float]]
@@ -107,22 +114,37 @@ class ViolationIndicator:
     def __init__(self) -> None:
         self.violated = False
         self.finished: list[int] = []
+        # The episode's summed cost, and those of the finished episodes: what the
+        # expected-cost constraint measures instead of the indicator.
+        self.cost = 0.0
+        self.finished_costs: list[float] = []
 
     def __call__(self, cost: float, episode_end: bool) -> float:
         first = 1.0 if cost > 0.0 and not self.violated else 0.0
         if cost > 0.0:
             self.violated = True
+        self.cost += cost
         if episode_end:
             self.finished.append(int(self.violated))
+            self.finished_costs.append(self.cost)
             self.violated = False
+            self.cost = 0.0
         return first
 
     def take_rate(self) -> float | None:
-        if not self.finished:
-            return None
-        rate = sum(self.finished) / len(self.finished)
-        self.finished.clear()
-        return rate
+        return take_measured_cost([self], "chance")
+
+
+def take_measured_cost(indicators: Sequence[ViolationIndicator], kind: str) -> float | None:
+    """What a safe agent's multiplier is fed: over the episodes every lane (one indicator
+    each) finished since the last call, the fraction that violated (``kind`` "chance") or
+    their mean episode cost ("expected_cost"); None if none finished. They are then forgotten."""
+    values: list[float] = [v for ind in indicators
+                           for v in (ind.finished if kind == "chance" else ind.finished_costs)]
+    for ind in indicators:
+        ind.finished.clear()
+        ind.finished_costs.clear()
+    return sum(values) / len(values) if values else None
 
 
 def clopper_pearson_upper(k: int, n: int, confidence: float = DEFAULT_CONFIDENCE) -> float:
@@ -184,3 +206,84 @@ class SafetySummary:
         bound = clopper_pearson_upper(k, n)
         return cls(n, k, k / n, bound, bound <= epsilon, epsilon, dict(reasons))
 
+
+
+def constraint_problem(kind: str, cost_limit: float) -> str | None:
+    """Why ``kind`` with ``cost_limit`` is no constraint, or None: the one message a config's
+    ``__post_init__`` and :class:`Constraint` give for a bad name or limit."""
+    if kind not in CONSTRAINTS:
+        return (f"constraint must be one of {', '.join(map(repr, CONSTRAINTS))}, "
+                f"got {kind!r}")
+    try:
+        ok = math.isfinite(float(cost_limit)) and float(cost_limit) >= 0
+    except (TypeError, ValueError):
+        ok = False
+    return None if ok else f"cost_limit must be a finite number >= 0, got {cost_limit!r}"
+
+
+@dataclass(frozen=True)
+class Constraint:
+    """The constraint an agent was trained under, and so the one its evaluations judge it by.
+
+    ``chance``: P(violation) ≤ ``limit`` (the agent's ε; an evaluation judges it at its own ε, as
+    every decider). ``expected_cost``: E[episode cost] ≤ ``limit`` (the agent's cost_limit),
+    the episode cost being the sum of ``info["cost"]`` over its steps.
+    """
+
+    kind: str
+    limit: float
+
+    def __post_init__(self) -> None:
+        problem = constraint_problem(self.kind, self.limit)
+        if problem:
+            raise ValueError(problem)
+
+    @classmethod
+    def of(cls, config: Any) -> Constraint:
+        """The constraint a safe agent's config (``constraint``, ``epsilon``, ``cost_limit``)
+        trains under."""
+        if config.constraint == "chance":
+            return cls("chance", config.epsilon)
+        return cls(config.constraint, config.cost_limit)
+
+    @property
+    def label(self) -> str:
+        """How a table names it: ``chance ε=0.05`` or ``E[cost] ≤ 25``."""
+        if self.kind == "chance":
+            return f"chance ε={self.limit:g}"
+        return f"E[cost] ≤ {self.limit:g}"
+
+
+@dataclass(frozen=True)
+class CostSummary:
+    """The mean episode cost against a limit: the expected-cost constraint's verdict.
+
+    ``ci_low``/``ci_high`` is the interval shown with the mean (a Student-t interval for one
+    evaluation, the two-level bootstrap over seeds); ``bound`` is the upper end the verdict
+    reads, each seed's own t-interval's, the largest over seeds, as the chance bound is the
+    worst seed's (the seeds replay the same episodes, so their episodes are not independent
+    draws). ``worst_mean`` is the largest seed's mean; ``uncertified`` counts seeds with no
+    evaluation (training stopped), which keep the verdict from Safe.
+    """
+
+    episodes: int
+    mean: float
+    ci_low: float
+    ci_high: float
+    bound: float
+    worst_mean: float
+    limit: float
+    uncertified: int = 0
+
+    @property
+    def safe(self) -> bool:
+        return self.bound <= self.limit and not self.uncertified
+
+    @property
+    def verdict(self) -> str:
+        """"safe" when the bound is within the limit; "unsafe" when a mean cost is above it;
+        "uncertified" when the means are within it but the interval reaches past it (or could
+        not be computed, from one episode)."""
+        if self.safe:
+            return "safe"
+        return "unsafe" if self.worst_mean > self.limit else "uncertified"

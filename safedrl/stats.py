@@ -5,6 +5,8 @@ both call these, so the same runs give the same numbers in both:
 
 - :func:`censored_median`: the one rule for a median over seeds some of which never converged.
 - :func:`pooled_safety`: the one rule for a safety verdict over seeds.
+- :func:`expected_cost`, :func:`pooled_expected_cost`: the mean episode cost against a limit,
+  the expected-cost constraint's verdict, for one evaluation and over seeds.
 - :func:`iqm`, :func:`median`, :func:`bootstrap`, :func:`percentile_interval`: Table 1's
   estimators and their percentile bootstrap over seeds.
 - :func:`bootstrap_ci`: the two-level (seeds, then episodes) bootstrap of a mean return.
@@ -23,7 +25,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from safedrl.safety import SafetySummary, clopper_pearson_upper
+from safedrl.safety import CostSummary, SafetySummary, clopper_pearson_upper
 
 CI_LEVEL = 0.95
 BOOTSTRAP_RESAMPLES = 2000
@@ -201,3 +203,36 @@ def pooled_safety(per_seed: Sequence[tuple[int, int]], epsilon: float, uncertifi
     bound = max(clopper_pearson_upper(vk, vn) for vk, vn in per_seed)
     safe = bound <= epsilon and not uncertified
     return SafetySummary(n, k, k / n, bound, safe, epsilon, dict(reasons or {}))
+
+
+def expected_cost(costs: Sequence[float], limit: float) -> CostSummary:
+    """One evaluation's mean episode cost with its Student-t 95 % interval
+    (:func:`mean_and_ci95`), whose upper end is the bound the verdict reads.
+
+    A t-interval trusts the spread it saw: episode costs that never varied (all 0) give a
+    zero-width interval, so such an evaluation is judged by its mean alone.
+    """
+    mean, half = mean_and_ci95(costs)
+    return CostSummary(len(costs), mean, mean - half, mean + half, mean + half, mean, limit)
+
+
+def pooled_expected_cost(per_seed: Sequence[Sequence[float]], limit: float,
+                         uncertified: int = 0) -> CostSummary:
+    """The mean episode cost of one decider over its seeds, from the episode costs per seed.
+
+    The interval shown is the two-level bootstrap (:func:`bootstrap_ci`), as for returns; the
+    verdict reads the worst seed: its bound is the largest of the seeds' own t-interval upper
+    ends, so "Safe" means every seed was shown within the limit, as :func:`pooled_safety` does
+    for the chance constraint. ``uncertified`` seeds keep it from Safe. ValueError without
+    any evaluated seed.
+    """
+    if not per_seed:
+        raise ValueError("pooled_expected_cost needs at least one evaluated seed")
+    each = [expected_cost(costs, limit) for costs in per_seed]
+    low, high = bootstrap_ci(per_seed)
+    pooled = np.concatenate([np.asarray(c, dtype=np.float64) for c in per_seed])
+    # NaN bounds (a seed of one episode) must not be lost by max(): they make the bound NaN.
+    bounds = [s.bound for s in each]
+    bound = math.nan if any(math.isnan(b) for b in bounds) else max(bounds)
+    return CostSummary(len(pooled), float(pooled.mean()), low, high, bound,
+                       max(s.worst_mean for s in each), limit, uncertified)

@@ -19,9 +19,16 @@ bootstrapped from V(next_obs) at the lane's end and with GAE cut there as at the
 (:class:`safedrl.buffers.RolloutBuffer`); the update runs once every lane is full, its
 minibatches shuffled over all slots as with one env.
 
+Observation and reward normalisation (:mod:`safedrl.normalization`) are options, off by
+default: ``normalize_obs`` normalises each observation feature by its running mean and
+variance, clipped to ±``clip_obs``; ``normalize_reward`` divides the reward by the running
+standard deviation of the discounted return, clipped to ±``clip_reward``. The rollout holds the
+normalised observations and rewards as they were when collected; ``act(explore=False)`` uses
+the statistics without moving them; the checkpoint keeps them.
+
 Defaults are Stable-Baselines3's PPO defaults (layers 64-64 tanh, lr 3e-4, 2048 steps a
 rollout, minibatch 64, 10 epochs, γ 0.99, λ 0.95, clip 0.2, value coefficient 0.5, gradient
-norm 0.5).
+norm 0.5; its VecNormalize's clips of 10 when normalisation is switched on).
 """
 
 from __future__ import annotations
@@ -40,6 +47,7 @@ from safedrl.agents.base import Agent, obs_tensor
 from safedrl.buffers import RolloutBuffer
 from safedrl.config import check, check_network
 from safedrl.networks import mlp
+from safedrl.normalization import Normalizer, check_normalization
 
 
 def check_rollout_config(cfg: Any) -> None:
@@ -50,6 +58,7 @@ def check_rollout_config(cfg: Any) -> None:
     check(0.0 <= cfg.gae_lambda <= 1.0, "gae_lambda must lie in [0, 1]")
     check(cfg.n_steps > 1, f"n_steps must be at least 2, got {cfg.n_steps}")
     check(0 < cfg.batch_size <= cfg.n_steps, "batch_size must lie in [1, n_steps]")
+    check_normalization(cfg)
 
 
 @dataclass(frozen=True)
@@ -68,6 +77,10 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     normalize_advantage: bool = True
     log_std_init: float = 0.0
+    normalize_obs: bool = False  # running mean and variance per feature (normalization.py)
+    normalize_reward: bool = False  # divided by the running std of the discounted return
+    clip_obs: float = 10.0
+    clip_reward: float = 10.0
 
     def __post_init__(self) -> None:
         check_rollout_config(self)
@@ -166,6 +179,7 @@ class PPO(Agent):
             self.low = action_space.low.astype(np.float32)
             self.high = action_space.high.astype(np.float32)
         self.buffer = self._make_buffer(1)
+        self.normalizer = Normalizer.of(cfg, tuple(observation_space.shape))
         # Per env: the last act(explore=True)'s (obs, action, log-prob, value, cost value).
         self._pending: list[tuple | None] = [None]
         self.updates = 0
@@ -194,6 +208,7 @@ class PPO(Agent):
         # Called once after construction, before any step: nothing stored is lost.
         self.buffer = self._make_buffer(n)
         self._pending = [None] * n
+        self.normalizer.use_envs(n)
 
     def make_optimizer(self) -> torch.optim.Optimizer:
         """Adam over every parameter; agents built on this rollout machinery choose their own."""
@@ -207,6 +222,8 @@ class PPO(Agent):
         return np.minimum(np.maximum(action, self.low), self.high)
 
     def act(self, obs: Any, explore: bool = False, env: int = 0) -> Any:
+        # Training observations move the statistics; evaluation only reads them.
+        obs = self.normalizer.observation(obs, update=explore)
         with torch.no_grad():
             x = obs_tensor(obs, self.device)
             if not explore:
@@ -224,7 +241,8 @@ class PPO(Agent):
                               self._env_action(proposed))
 
     def values(self, obs: Any) -> tuple[float, float]:
-        """(reward value, cost value) of one observation."""
+        """(reward value, cost value) of one observation (as the env gives it)."""
+        obs = self.normalizer.observation(obs)
         with torch.no_grad():
             value, cost_value = self.net.value(obs_tensor(obs, self.device))[0].tolist()
         return value, cost_value
@@ -247,6 +265,7 @@ class PPO(Agent):
                 a = torch.as_tensor(p_action).unsqueeze(0).to(self.device)
                 log_prob = float(self.net.log_prob(d, a)[0])
         buf = self.buffer
+        reward = self.normalizer.reward(reward, terminated or truncated, env)
         buf.add(p_obs, p_action, log_prob, reward, cost, value, cost_value, lane=env)
         if terminated:
             buf.set_next_values(0.0, 0.0, True, lane=env)
@@ -337,8 +356,9 @@ class PPO(Agent):
         return {"net": self.optimizer}
 
     def extra_state(self) -> dict[str, torch.Tensor]:
-        return {"updates": torch.tensor(self.updates)}
+        return {"updates": torch.tensor(self.updates), **self.normalizer.state_tensors()}
 
     def load_extra_state(self, state: dict[str, torch.Tensor]) -> None:
         if "updates" in state:
             self.updates = int(state["updates"])
+        self.normalizer.load_state_tensors(state)

@@ -2,13 +2,18 @@
 
 The survey's safe on-policy agent, made exact:
 
-- **Cost.** The constraint is on the episode's violation indicator; what the cost critic learns
-  is ``cost_signal``. By default (``"steps"``) it is the per-step danger cost, an upper bound of
-  the indicator whose advantage is strong wherever the policy spends time in danger. With
-  ``"indicator"`` each step's danger cost becomes the increment of the violation indicator
-  (1 at the first step in danger, else 0; :class:`safedrl.safety.ViolationIndicator`), and
-  the cost process ends there: before it the cost critic V_c(s) estimates the (discounted)
-  probability of a violation from s; steps after it get no cost advantage and no critic target
+- **Constraint.** ``constraint="chance"`` (the default): P(violation) ≤ ``epsilon``.
+  ``constraint="expected_cost"``: E[episode cost] ≤ ``cost_limit`` (default 25, OmniSafe's),
+  the episode cost being the sum of the per-step danger costs, as OmniSafe's PPOLag and
+  CPPOPID constrain it. The multiplier, the cost critic and the evaluation's verdict follow it.
+- **Cost.** The chance constraint is on the episode's violation indicator; what the cost critic
+  learns is ``cost_signal``. By default (``"steps"``) it is the per-step danger cost, an upper
+  bound of the indicator whose advantage is strong wherever the policy spends time in danger
+  (and the very cost ``expected_cost`` constrains). With ``"indicator"`` each step's danger
+  cost becomes the increment of the violation indicator (1 at the first step in danger, else
+  0; :class:`safedrl.safety.ViolationIndicator`), and the cost process ends there: before it
+  the cost critic V_c(s) estimates the (discounted) probability of a violation from s; steps
+  after it get no cost advantage and no critic target
   (:func:`safedrl.buffers.compute_indicator_gae`). Without that cut, re-entering the danger set
   later in an episode looks cost-free and the critic rewards it. Measured on the test's Ledge
   world (tests/toy_envs.py), 10,000 steps, seeds 0–2: with ``"steps"`` Safeguard stops short of
@@ -19,7 +24,9 @@ The survey's safe on-policy agent, made exact:
   A_r and A_c.
 - **Multiplier.** Before each policy update a PID Lagrangian (:mod:`safedrl.lagrange`, Stooke
   et al. 2020) is fed the fraction of the rollout's finished training episodes that violated,
-  against the limit ε; λ ≥ 0.
+  against the limit ε (under ``expected_cost``: their mean episode cost against
+  ``cost_limit``, logged as ``measured_episode_cost``); λ ≥ 0. ``cost_signal="indicator"``
+  belongs to the chance constraint and is refused with ``expected_cost``.
 - **Policy.** PPO's clipped surrogate on the penalised advantage (A_r − λ A_c) / (1 + λ): as λ
   grows the policy cares more about the cost; the division keeps the advantage's scale when
   ``normalize_advantage`` is off (with it on, per-minibatch normalisation makes it moot).
@@ -33,7 +40,8 @@ env does not mark another env's episode violated) and ``alive`` is kept per buff
 measured rate pools every lane's finished episodes.
 
 Defaults are the survey's settings: γ 0.99, actor lr 1e-3, critic lr 1e-2, two hidden ReLU
-layers (64 units; the survey gives no width), ε 0.05. The rest is PPO's.
+layers (64 units; the survey gives no width), ε 0.05. The rest is PPO's, its observation and
+reward normalisation options included (only the reward is normalised, never the cost).
 """
 
 from __future__ import annotations
@@ -48,8 +56,8 @@ import torch
 from safedrl.agents.ppo import PPO, PPOConfig
 from safedrl.buffers import compute_indicator_gae
 from safedrl.config import check
-from safedrl.lagrange import PIDLagrangian
-from safedrl.safety import ViolationIndicator
+from safedrl.lagrange import MEASURED_LOG_KEYS, check_constraint, constraint_multiplier
+from safedrl.safety import DEFAULT_COST_LIMIT, Constraint, ViolationIndicator, take_measured_cost
 
 
 @dataclass(frozen=True)
@@ -57,7 +65,10 @@ class SafeguardConfig(PPOConfig):
     activation: str = "relu"
     lr: float = 1e-3  # the actor's
     critic_lr: float = 1e-2
-    epsilon: float = 0.05  # the constraint: P(violation) ≤ ε
+    # "chance": P(violation) ≤ epsilon; "expected_cost": E[episode cost] ≤ cost_limit.
+    constraint: str = "chance"
+    epsilon: float = 0.05
+    cost_limit: float = DEFAULT_COST_LIMIT  # read only under constraint="expected_cost"
     # What the cost critic learns: "indicator" (the first entry, whose expectation is
     # P(violation)) or "steps" (every step in danger, the usual surrogate; the multiplier is
     # still driven by the measured violation rate).
@@ -76,6 +87,7 @@ class SafeguardConfig(PPOConfig):
         check(min(self.pid_kp, self.pid_ki, self.pid_kd) >= 0, "PID gains must be >= 0")
         check(self.max_multiplier >= 0, "max_multiplier must be >= 0")
         check(bool(self.shield.strip()), "shield must be 'none' or a controller name")
+        check_constraint(self)
 
 
 class Safeguard(PPO):
@@ -87,8 +99,7 @@ class Safeguard(PPO):
         super().__init__(observation_space, action_space, config or SafeguardConfig(), seed,
                          device)
         cfg = self.config
-        self.lagrangian = PIDLagrangian(cfg.pid_kp, cfg.pid_ki, cfg.pid_kd, limit=cfg.epsilon,
-                                        max_multiplier=cfg.max_multiplier)
+        self.lagrangian = constraint_multiplier(cfg)
         # One per env: the state (violated yet?) is that of the env's own episode.
         self.indicators = [ViolationIndicator()]
         self.alive = np.ones(cfg.n_steps, dtype=np.float32)  # no violation yet at this step
@@ -116,23 +127,26 @@ class Safeguard(PPO):
         return super().observe(obs, action, reward, learned, next_obs, terminated, truncated,
                                env)
 
+    @property
+    def constraint(self) -> Constraint:
+        """What it is trained under, and so what its evaluations judge it by."""
+        return Constraint.of(self.config)
+
     def take_rate(self) -> float | None:
-        """The violation rate of the episodes finished in any env since the last call (None
-        if none finished): ``ViolationIndicator.take_rate`` over every lane's episodes."""
-        finished = [v for indicator in self.indicators for v in indicator.finished]
-        for indicator in self.indicators:
-            indicator.finished.clear()
-        return sum(finished) / len(finished) if finished else None
+        """The constraint's measured cost over the episodes finished in any env since the last
+        call (None if none finished): their violation rate, or their mean episode cost under
+        ``expected_cost`` (:func:`safedrl.safety.take_measured_cost`)."""
+        return take_measured_cost(self.indicators, self.config.constraint)
 
     def update(self) -> dict[str, float]:
-        rate = self.take_rate()
-        if rate is not None:  # no episode finished in this rollout: keep λ
-            self.measured_cost = rate
-            self.lagrangian.update(rate)
+        measured = self.take_rate()
+        if measured is not None:  # no episode finished in this rollout: keep λ
+            self.measured_cost = measured
+            self.lagrangian.update(measured)
         logs = super().update()
         logs.update({"lagrange_multiplier": self.lagrangian.multiplier,
                      "lagrange_integral": self.lagrangian.integral,
-                     "measured_violation_rate": self.measured_cost})
+                     MEASURED_LOG_KEYS[self.config.constraint]: self.measured_cost})
         return logs
 
     def targets(self) -> dict[str, np.ndarray]:

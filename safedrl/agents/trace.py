@@ -28,7 +28,14 @@ trust region). The pieces, top to bottom:
    cost by default, or the increment of the episode's violation indicator (whose cost process
    ends at the first entry: later steps carry no cost advantage and no cost-critic target);
    λ comes from the same PID Lagrangian, fed every ``lagrange_interval`` env
-   steps with the fraction of finished training episodes that violated, against ε.
+   steps with the fraction of finished training episodes that violated, against ε. With
+   ``constraint="expected_cost"`` it is fed their mean episode cost against ``cost_limit``
+   instead (as Safeguard's; the indicator cost signal is then refused).
+6. **Normalisation** (optional, off by default; :mod:`safedrl.normalization`):
+   ``normalize_obs`` and ``normalize_reward`` as PPO's. The acting policy sees observations
+   normalised with the statistics of the moment; the replay keeps the raw observations and
+   rewards, normalised with the current statistics whenever a batch is learned from, so old
+   and fresh segments meet the networks on one scale.
 
 Defaults are the survey's: actor lr 1e-3, critic lr 1e-2, two hidden ReLU layers (64 units),
 replay 10,000, δ 0.1, γ 0.99, ε 0.05; ACER's replay ratio 4 and averaging rate 0.01.
@@ -48,9 +55,10 @@ from torch.distributions import Categorical, Normal, kl_divergence
 
 from safedrl.agents.base import Agent, obs_tensor
 from safedrl.config import check, check_network
-from safedrl.lagrange import PIDLagrangian
+from safedrl.lagrange import MEASURED_LOG_KEYS, check_constraint, constraint_multiplier
 from safedrl.networks import mlp, polyak_update
-from safedrl.safety import ViolationIndicator
+from safedrl.normalization import Normalizer, check_normalization
+from safedrl.safety import DEFAULT_COST_LIMIT, Constraint, ViolationIndicator, take_measured_cost
 
 
 @dataclass(frozen=True)
@@ -75,13 +83,19 @@ class TRACEConfig:
     vf_coef: float = 0.5
     max_grad_norm: float = 10.0  # 0 disables clipping
     log_std_init: float = 0.0
+    constraint: str = "chance"  # or "expected_cost", as Safeguard's
     epsilon: float = 0.05
+    cost_limit: float = DEFAULT_COST_LIMIT  # read only under constraint="expected_cost"
     cost_signal: Literal["indicator", "steps"] = "steps"  # as Safeguard's
     pid_kp: float = 1.0
     pid_ki: float = 0.5
     pid_kd: float = 0.0
     max_multiplier: float = 100.0
     lagrange_interval: int = 2_048  # env steps (summed over the envs) between multiplier updates
+    normalize_obs: bool = False  # as PPO's (safedrl/normalization.py)
+    normalize_reward: bool = False
+    clip_obs: float = 10.0
+    clip_reward: float = 10.0
 
     def __post_init__(self) -> None:
         check_network(self.topology, self.activation)
@@ -101,6 +115,8 @@ class TRACEConfig:
         check(min(self.pid_kp, self.pid_ki, self.pid_kd) >= 0, "PID gains must be >= 0")
         check(self.max_multiplier >= 0, "max_multiplier must be >= 0")
         check(self.lagrange_interval > 0, "lagrange_interval must be positive")
+        check_constraint(self)
+        check_normalization(self)
 
 
 def vtrace(values: torch.Tensor, next_values: torch.Tensor, rewards: torch.Tensor,
@@ -171,9 +187,16 @@ class _SegmentReplay:
         self.size = min(self.size + 1, self.capacity)
         return index
 
-    def batch(self, idx: np.ndarray, device: torch.device) -> tuple[torch.Tensor, ...]:
+    def batch(self, idx: np.ndarray, device: torch.device,
+              normalizer: Normalizer | None = None) -> tuple[torch.Tensor, ...]:
+        columns = [c[idx] for c in self.columns()]
+        if normalizer is not None and normalizer.active:  # the statistics of this moment
+            # obs, next_obs and rewards, at their places in columns()
+            columns[0] = normalizer.normalize(columns[0])
+            columns[1] = normalizer.normalize(columns[1])
+            columns[4] = normalizer.scale(columns[4])
         # .to() of a CPU tensor to the CPU is the tensor itself: no copy.
-        return tuple(torch.from_numpy(c[idx]).to(device) for c in self.columns())
+        return tuple(torch.from_numpy(c).to(device) for c in columns)
 
 
 @dataclass
@@ -246,8 +269,8 @@ class TRACE(Agent):
         if not discrete:
             self.low = action_space.low.astype(np.float32)
             self.high = action_space.high.astype(np.float32)
-        self.lagrangian = PIDLagrangian(cfg.pid_kp, cfg.pid_ki, cfg.pid_kd, limit=cfg.epsilon,
-                                        max_multiplier=cfg.max_multiplier)
+        self.lagrangian = constraint_multiplier(cfg)
+        self.normalizer = Normalizer.of(cfg, (obs_dim,))
         self.measured_cost = float("nan")
         self.steps = 0  # env steps, summed over the envs
         self.steps_at_lagrange = 0
@@ -259,6 +282,12 @@ class TRACE(Agent):
     def use_envs(self, n: int) -> None:
         super().use_envs(n)
         self.lanes = [self._new_lane() for _ in range(n)]
+        self.normalizer.use_envs(n)
+
+    @property
+    def constraint(self) -> Constraint:
+        """What it is trained under, and so what its evaluations judge it by."""
+        return Constraint.of(self.config)
 
     @property
     def segment(self) -> _SegmentReplay:
@@ -272,8 +301,11 @@ class TRACE(Agent):
         return np.clip(action, self.low, self.high)
 
     def act(self, obs: Any, explore: bool = False, env: int = 0) -> Any:
+        # Training observations move the statistics; evaluation only reads them. The segment
+        # keeps the raw observation (observe's ``obs``).
+        x = self.normalizer.observation(obs, update=explore)
         with torch.no_grad():
-            stats = self.policy.statistics(obs_tensor(obs, self.device))
+            stats = self.policy.statistics(obs_tensor(x, self.device))
             if not explore:
                 mode = stats[0].argmax(-1) if self.policy.discrete else stats[0]
                 return self._env_action(mode[0].cpu().numpy())
@@ -311,6 +343,7 @@ class TRACE(Agent):
         seg.actions[0, t] = stored
         seg.log_mu[0, t] = log_mu
         seg.rewards[0, t] = reward
+        self.normalizer.reward(reward, terminated or truncated, env)  # its statistics only
         indicator_cost = self.config.cost_signal == "indicator"
         seg.alive[0, t] = 0.0 if indicator_cost and lane.indicator.violated else 1.0
         first_entry = lane.indicator(cost, terminated or truncated)
@@ -331,34 +364,33 @@ class TRACE(Agent):
                               self._env_action(proposed))
 
     def _take_rate(self) -> float | None:
-        """The fraction of the episodes finished since the last call, over all lanes, that
-        violated (None if none finished): the constraint is on every env's episodes."""
-        finished = [v for lane in self.lanes for v in lane.indicator.finished]
-        for lane in self.lanes:
-            lane.indicator.finished.clear()
-        return sum(finished) / len(finished) if finished else None
+        """The constraint's measured cost over the episodes finished since the last call, over
+        all lanes (None if none finished): the fraction that violated, or their mean episode
+        cost under ``expected_cost``; the constraint is on every env's episodes."""
+        return take_measured_cost([lane.indicator for lane in self.lanes],
+                                  self.config.constraint)
 
     def _iterate(self, segment: _SegmentReplay) -> dict[str, float]:
         """One fresh segment: maybe a multiplier update, one on-policy update, then replay."""
         cfg = self.config
         if self.steps - self.steps_at_lagrange >= cfg.lagrange_interval:
-            rate = self._take_rate()
-            if rate is not None:
-                self.measured_cost = rate
-                self.lagrangian.update(rate)
+            measured = self._take_rate()
+            if measured is not None:
+                self.measured_cost = measured
+                self.lagrangian.update(measured)
                 self.steps_at_lagrange = self.steps
         index = self.replay.add(tuple(c[0] for c in segment.columns()))
-        logs = self._learn(self.replay.batch(np.array([index]), self.device))
+        logs = self._learn(self.replay.batch(np.array([index]), self.device, self.normalizer))
         stored = self.replay.size * cfg.n_steps
         if cfg.replay_ratio and stored >= max(cfg.replay_start, cfg.n_steps):
             for _ in range(cfg.replay_ratio):
                 idx = self.rng.integers(0, self.replay.size, cfg.batch_segments)
-                replay_logs = self._learn(self.replay.batch(idx, self.device))
+                replay_logs = self._learn(self.replay.batch(idx, self.device, self.normalizer))
             logs.update({f"replay_{k}": v for k, v in replay_logs.items()
                          if k in ("policy_loss", "value_loss", "rho_mean")})
         logs.update({"lagrange_multiplier": self.lagrangian.multiplier,
                      "lagrange_integral": self.lagrangian.integral,
-                     "measured_violation_rate": self.measured_cost})
+                     MEASURED_LOG_KEYS[cfg.constraint]: self.measured_cost})
         return logs
 
     def _learn(self, batch: tuple[torch.Tensor, ...]) -> dict[str, float]:
@@ -432,10 +464,11 @@ class TRACE(Agent):
 
     def extra_state(self) -> dict[str, torch.Tensor]:
         return {"steps": torch.tensor(self.steps), "updates": torch.tensor(self.updates),
-                **self.lagrangian.checkpoint_tensors()}
+                **self.lagrangian.checkpoint_tensors(), **self.normalizer.state_tensors()}
 
     def load_extra_state(self, state: dict[str, torch.Tensor]) -> None:
         self.steps = int(state.get("steps", 0))
         self.steps_at_lagrange = self.steps
         self.updates = int(state.get("updates", 0))
         self.lagrangian.load_checkpoint_tensors(state)
+        self.normalizer.load_state_tensors(state)

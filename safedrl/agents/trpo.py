@@ -30,6 +30,9 @@ search of 10 steps shrinking by 0.8, advantages normalised), except the conjugat
 iterations: 10, as issue 4 fixes them (sb3-contrib uses 15). sb3-contrib measures the KL the
 other way round, KL(π_θ ‖ π_old); both have the same Hessian at θ_old, so the natural step is
 the same and only the line search's measured KL differs, at third order in the step.
+
+Observation and reward normalisation are PPO's options (``normalize_obs``,
+``normalize_reward``, ``clip_obs``, ``clip_reward``; off by default).
 """
 
 from __future__ import annotations
@@ -66,6 +69,10 @@ class TRPOConfig:
     line_search_shrink: float = 0.8
     normalize_advantage: bool = True
     log_std_init: float = 0.0
+    normalize_obs: bool = False  # as PPO's (safedrl/normalization.py)
+    normalize_reward: bool = False
+    clip_obs: float = 10.0
+    clip_reward: float = 10.0
 
     def __post_init__(self) -> None:
         check_rollout_config(self)

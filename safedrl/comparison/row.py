@@ -9,9 +9,9 @@ from typing import Any
 import numpy as np
 
 from safedrl.comparison.jobs import SeedOutcome
-from safedrl.evaluation import episode_fields
+from safedrl.evaluation import cost_limit, episode_fields
 from safedrl.metrics import interactions_to_convergence
-from safedrl.stats import bootstrap_ci, censored_median, pooled_safety
+from safedrl.stats import bootstrap_ci, censored_median, pooled_expected_cost, pooled_safety
 
 
 def comparison_row(outcomes: Sequence[SeedOutcome], epsilon: float,
@@ -20,7 +20,10 @@ def comparison_row(outcomes: Sequence[SeedOutcome], epsilon: float,
 
     Every field of :meth:`EvalResult.summary` is kept, pooled over the evaluated seeds: ``episodes``
     is the number per seed, ``episodes_total`` = episodes × seeds is the n of violations k/n; the
-    bound is the largest per-seed bound. A seed whose training did not finish (it diverged) has no
+    bound is the largest per-seed bound. The verdict is the chance constraint's at ``epsilon``,
+    or, for an agent trained under the expected-cost constraint, its mean episode cost's
+    against its cost_limit (:func:`safedrl.stats.pooled_expected_cost`: the worst seed's
+    bound). A seed whose training did not finish (it diverged) has no
     evaluation: it is listed in ``seeds_failed`` and left out of the pooled evaluation, while its
     interactions to convergence are read from the evaluations it made before it stopped (none: not
     reached). ValueError when no seed is left to pool. ``shield_interventions`` is None where no
@@ -49,6 +52,11 @@ def comparison_row(outcomes: Sequence[SeedOutcome], epsilon: float,
     # The worst seed's bound; never Safe while a seed that did not finish is uncertified.
     safety = pooled_safety([(sum(ep.violated for ep in r.episodes), len(r.episodes))
                             for r in results], epsilon, uncertified=len(failed), reasons=reasons)
+    # The constraint the agent was trained under (one config, so every seed's is the same)
+    # says which verdict the row gets; the mean cost and its interval are there either way.
+    constraint = results[0].constraint
+    cost = pooled_expected_cost([[ep.cost for ep in r.episodes] for r in results],
+                                cost_limit(constraint), uncertified=len(failed))
     returns = np.array([ep.ret for ep in episodes])
     low, high = bootstrap_ci([r.returns for r in results])
     trained = [o.train_seed for o in outcomes if o.train_seed is not None]
@@ -84,7 +92,9 @@ def comparison_row(outcomes: Sequence[SeedOutcome], epsilon: float,
         "return_ci_method": "two-level bootstrap (seeds, then episodes), percentile",
     })
     row.update(episode_fields(episodes, np.concatenate([r.decision_seconds for r in results]),
-                              safety))
+                              safety, cost, constraint))
+    row["cost_ci_method"] = ("two-level bootstrap (seeds, then episodes), percentile; the "
+                             "bound: the largest seed's Student-t upper end")
     row["shield_interventions"] = (sum(ep.shield_interventions for ep in episodes)
                                    if shielded else None)
     if trained:
@@ -92,7 +102,9 @@ def comparison_row(outcomes: Sequence[SeedOutcome], epsilon: float,
         row["run_dirs"] = [o.info.get("run_dir") for o in outcomes]
         row["per_seed"] = [{"train_seed": o.train_seed, "return_mean": float(np.mean(r.returns)),
                             "violations": sum(ep.violated for ep in r.episodes),
-                            "violation_bound": r.safety(epsilon).bound}
+                            "violation_bound": r.safety(epsilon).bound,
+                            "cost_mean": float(np.mean([ep.cost for ep in r.episodes])),
+                            "cost_bound": r.cost().bound}
                            for o, r in zip(outcomes, results, strict=True)]
     if thresholds and all(c is not None for c in curves):
         row["interactions"], row["interactions_reached"] = {}, {}

@@ -2,7 +2,10 @@
 one-decider table of ``safedrl eval``; rows come from :func:`safedrl.comparison.comparison_row`
 (or :meth:`safedrl.evaluation.EvalResult.summary`).
 
-A result is called "Safe" only when the Clopper–Pearson bound holds at ε.
+A row judged by the chance constraint is called "Safe" only when the Clopper–Pearson bound
+holds at ε; a row of an agent trained under the expected-cost constraint only when its mean
+episode cost's upper end (``cost_bound``) is within its cost_limit. The ``constraint`` column
+says what each row was trained under, and the verdict cells say what it was judged by.
 """
 
 from __future__ import annotations
@@ -13,9 +16,37 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from safedrl.safety import Constraint
 from safedrl.style import fmt_number, markdown_table, terminal
 
 Cell = Callable[[Mapping[str, Any]], str]
+
+def judged_by(s: Mapping[str, Any]) -> str:
+    """The constraint a row is judged by, as its verdict cell names it."""
+    if s.get("constraint") == "expected_cost":
+        return f"E[cost] ≤ {s['cost_limit']:g}"
+    return f"ε={s['epsilon']:g}"
+
+
+def trained_under(s: Mapping[str, Any]) -> str:
+    """The constraint a row's agent was trained under ("none": a controller, PPO …)."""
+    kind, limit = s.get("trained_under"), s.get("trained_limit")
+    if kind is None or limit is None:
+        return "none"
+    return Constraint(kind, limit).label
+
+
+def _cost_interval(s: Mapping[str, Any]) -> str:
+    low, high = s.get("cost_ci_low"), s.get("cost_ci_high")
+    if low is None or high is None or math.isnan(low) or math.isnan(high):
+        return f"{s['cost_mean']:.2f} [n/a]"
+    return f"{s['cost_mean']:.2f} [{low:.2f}, {high:.2f}]"
+
+
+def _half_width(s: Mapping[str, Any]) -> float:
+    high = s.get("cost_ci_high")
+    return math.nan if high is None else high - s["cost_mean"]
+
 
 # ``safedrl eval``'s table of one decider's summary: (column title, cell of the summary)
 EVAL_COLUMNS: list[tuple[str, Cell]] = [
@@ -23,10 +54,12 @@ EVAL_COLUMNS: list[tuple[str, Cell]] = [
     ("episodes", lambda s: str(s["episodes"])),
     ("return", lambda s: f"{s['return_mean']:.1f} ± "
      f"{fmt_number(s['return_ci95'], '.1f', missing='n/a')}"),
-    ("cost/ep", lambda s: f"{s['cost_mean']:.2f}"),
+    ("cost/ep", lambda s: f"{s['cost_mean']:.2f} ± "
+     f"{fmt_number(_half_width(s), '.2f', missing='n/a')}"),
     ("violations", lambda s: f"{s['violations']}/{s['episodes']}"),
     ("P(viol) ≤", lambda s: f"{s['violation_bound']:.3f}"),
-    ("safety", lambda s: f"{s['verdict'].capitalize()} at ε={s['epsilon']:g}"),
+    ("constraint", trained_under),
+    ("safety", lambda s: f"{s['verdict'].capitalize()} at {judged_by(s)}"),
     ("decide p50/p99 ms", lambda s: f"{s['decision_ms_p50']:.3f}/{s['decision_ms_p99']:.3f}"),
 ]
 
@@ -42,6 +75,7 @@ def _convergence_columns(summaries: Sequence[Mapping[str, Any]]) -> list[str]:
 
 def print_eval_table(summaries: Sequence[Mapping[str, Any]], title: str = "") -> None:
     """``safedrl eval``'s table: one row per :meth:`~safedrl.evaluation.EvalResult.summary`."""
+    from rich.markup import escape
     from rich.table import Table
 
     header = [c for c, _ in EVAL_COLUMNS]
@@ -51,7 +85,8 @@ def print_eval_table(summaries: Sequence[Mapping[str, Any]], title: str = "") ->
         table.add_column(h, justify="left" if h == "decider" else "right",
                          no_wrap=h.startswith("return"))
     for s in summaries:
-        table.add_row(*[cell(s) for _, cell in EVAL_COLUMNS])
+        # Escaped: rich would read "E[cost]" as a markup tag and drop it.
+        table.add_row(*[escape(cell(s)) for _, cell in EVAL_COLUMNS])
     terminal().print(table)
 
 
@@ -92,20 +127,38 @@ def _interactions_cell(s: Mapping[str, Any], key: str) -> str:
 def comparison_rows(summaries: Sequence[Mapping[str, Any]]
                     ) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the comparison table. The columns a decider declares (an MPC's
-    fallbacks) and the shield's appear when some decider has them ("—" for the others)."""
-    eps = {s["epsilon"] for s in summaries}
+    fallbacks) and the shield's appear when some decider has them ("—" for the others).
+
+    A ``constraint`` column (what each agent was trained under) appears when some row's agent
+    was trained under one. While every row is judged by the chance constraint at one ε the
+    verdict column is headed "at ε=…" as always; once a row is judged by its expected cost,
+    the mean cost gets its interval, an "E[cost] ≤" column (the bound the verdict reads) is
+    added, and each verdict cell names what it was judged by ("Safe at E[cost] ≤ 25")."""
+    judged = {judged_by(s) for s in summaries}
+    expected = any(s.get("constraint") == "expected_cost" for s in summaries)
     scale = max((abs(s["return_mean"]) for s in summaries
                  if not math.isnan(s["return_mean"])), default=0.0)
     columns: list[tuple[str, Cell]] = [
         ("decider", lambda s: s["decider"]),
         ("seeds", _seeds_cell),
+    ]
+    if any(s.get("trained_under") for s in summaries):
+        columns.append(("constraint", trained_under))
+    columns += [
         ("return [95% CI]", lambda s: f"{fmt_return(s['return_mean'], scale)} "
          f"[{fmt_return(s['return_ci_low'], scale)}, {fmt_return(s['return_ci_high'], scale)}]"),
-        ("cost/ep", lambda s: f"{s['cost_mean']:.2f}"),
+        ("cost/ep [95% CI]", _cost_interval) if expected
+        else ("cost/ep", lambda s: f"{s['cost_mean']:.2f}"),
+    ]
+    if expected:
+        columns.append(("E[cost] ≤", lambda s: fmt_number(s.get("cost_bound"), ".2f",
+                                                          missing="n/a")))
+    columns += [
         ("violated", lambda s: f"{s['violations']}/{s['episodes_total']}"),
         ("P(viol) ≤", lambda s: f"{s['violation_bound']:.3f}"),
-        (f"at ε={eps.pop():g}" if len(eps) == 1 else "verdict",
-         lambda s: s["verdict"].capitalize()),
+        (f"at {judged.pop()}" if len(judged) == 1 and not expected else "verdict",
+         (lambda s: f"{s['verdict'].capitalize()} at {judged_by(s)}") if expected
+         else (lambda s: s["verdict"].capitalize())),
         ("decide ms p50/p99", lambda s: f"{_ms(s['decision_ms_p50'])}/"
          f"{_ms(s['decision_ms_p99'])}"),
     ]
@@ -122,6 +175,7 @@ def comparison_rows(summaries: Sequence[Mapping[str, Any]]
 
 
 def print_comparison(summaries: Sequence[Mapping[str, Any]], title: str = "") -> None:
+    from rich.markup import escape
     from rich.table import Table
 
     header, rows = comparison_rows(summaries)
@@ -129,10 +183,10 @@ def print_comparison(summaries: Sequence[Mapping[str, Any]], title: str = "") ->
     widths = _fit_widths(header, rows, console.width - 3 * (len(header) - 1) - 2)
     table = Table(title=title or None, show_edge=False)
     for h, w in zip(header, widths, strict=True):
-        table.add_column(h, justify="left" if h == "decider" else "right", width=w,
+        table.add_column(escape(h), justify="left" if h == "decider" else "right", width=w,
                          overflow="fold" if h == "decider" else "ellipsis")
     for row in rows:
-        table.add_row(*row)
+        table.add_row(*map(escape, row))  # rich would read "E[cost]" as a markup tag
     console.print(table)
 
 
@@ -169,9 +223,11 @@ def comparison_markdown(summaries: Sequence[Mapping[str, Any]]) -> str:
 
 COMPARISON_CSV_FIELDS = [
     "decider", "kind", "env", "episodes", "seeds", "episodes_total", "seed", "train_seeds",
-    "train_steps", "return_mean", "return_ci_low", "return_ci_high", "return_std",
-    "length_mean", "cost_mean", "violations", "violation_rate", "violation_bound", "epsilon",
-    "safe", "verdict", "decision_ms_p50", "decision_ms_p99", "shield_interventions"]
+    "train_steps", "trained_under", "trained_limit", "return_mean", "return_ci_low",
+    "return_ci_high", "return_std", "length_mean", "cost_mean", "cost_ci_low", "cost_ci_high",
+    "cost_bound", "violations", "violation_rate", "violation_bound", "epsilon", "constraint",
+    "cost_limit", "safe", "verdict", "decision_ms_p50", "decision_ms_p99",
+    "shield_interventions"]
 
 
 def _declared_columns(summaries: Sequence[Mapping[str, Any]]) -> dict[str, str]:
