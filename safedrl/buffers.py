@@ -13,6 +13,8 @@ class ReplayBuffer:
     terminal, so its next observation is still bootstrapped.
     """
 
+    SNAPSHOT_ROWS = "size"  # a resume snapshot keeps the filled rows only (safedrl/snapshot.py)
+
     def __init__(self, capacity: int, obs_shape: tuple[int, ...], action_shape: tuple[int, ...],
                  action_dtype: np.dtype | type = np.float32, extra: dict[str, tuple] | None = None):
         if capacity <= 0:

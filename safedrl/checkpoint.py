@@ -32,6 +32,13 @@ def save_checkpoint(path: str | Path, *, agent: str, env: str, config: dict[str,
                "config": json.dumps(config, allow_nan=False),
                "env_setup": json.dumps(setup, allow_nan=False),
                "steps": int(steps), "state": state}
+    save_atomically(path, payload)
+
+
+def save_atomically(path: str | Path, payload: Any) -> None:
+    """``torch.save(payload)`` to a temporary file beside ``path``, then renamed over it:
+    a reader (or a run killed while writing) never sees half a file."""
+    path = Path(path)
     # Serialised in memory first: torch.save turns a failed write into a RuntimeError with no
     # errno, and a full disk must reach the caller as the OSError (ENOSPC) it is.
     buffer = io.BytesIO()

@@ -9,8 +9,8 @@ from pathlib import Path
 
 METRICS_COLUMNS = (
     "step", "episodes", "return_mean", "return_std", "length_mean", "cost_mean", "violations",
-    "violation_rate", "violation_bound", "train_episodes", "train_return", "train_cost",
-    "wall_s", "steps_per_s",
+    "violation_rate", "violation_bound", "cost_ci_low", "cost_ci_high", "cost_bound",
+    "train_episodes", "train_return", "train_cost", "wall_s", "steps_per_s",
 )
 # Columns that measure the machine rather than the learning; excluded when runs are compared.
 WALL_COLUMNS = ("wall_s", "steps_per_s")

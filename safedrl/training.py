@@ -41,16 +41,20 @@ import numpy as np
 
 from safedrl.agents import AGENTS, Agent
 from safedrl.agents.base import device_problem, size_problem
-from safedrl.checkpoint import save_checkpoint
+from safedrl.checkpoint import save_atomically, save_checkpoint
 from safedrl.config import apply_overrides, config_to_dict
 from safedrl.errors import DiskFull, UsageError, is_disk_full
 from safedrl.evaluation import evaluate
 from safedrl.json_io import to_json, write_json
 from safedrl.metrics import METRICS_COLUMNS, interactions_to_convergence
 from safedrl.reproducible import kernel_record
+from safedrl.resume import FILE as RESUME_FILE
+from safedrl.resume import FORMAT as RESUME_FORMAT
+from safedrl.resume import EpisodeRecorder
 from safedrl.safety import DEFAULT_EPSILON, EpisodeStats
 from safedrl.seeding import seed_everything, single_thread_torch
 from safedrl.shield import BackupMaker, deploy, shield_name
+from safedrl.snapshot import capture, restore
 from safedrl.vector import MAX_ENVS, choose_mode, close_quietly, make_vector_env, transitions
 from safedrl.vector import MODES as VECTOR_MODES
 
@@ -106,6 +110,11 @@ class RunSpec:
     env_options: dict[str, Any] = field(default_factory=dict)
     env_imports: tuple[str, ...] = ()
     vector_kwargs: dict[str, Any] = field(default_factory=dict)
+    resume: bool = False  # continue the run in run_dir from its resume.pt (safedrl.resume)
+
+    def make_recorded_env(self) -> gym.Env:
+        """One of the run's training envs: :meth:`make_env`, keeping what a resume replays."""
+        return EpisodeRecorder(self.make_env())
 
     def make_env(self) -> gym.Env:
         """One env of this run: shielded by the backup controller when the config says so."""
@@ -217,7 +226,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                 device: str = "cpu", vector: str = "auto",
                 *, env_maker: EnvMaker, backup_maker: BackupMaker | None = None,
                 env_options: dict[str, Any] | None = None, env_imports: tuple[str, ...] = (),
-                vector_kwargs: dict[str, Any] | None = None) -> RunSpec:
+                vector_kwargs: dict[str, Any] | None = None, resume: bool = False) -> RunSpec:
     """Check every input of a run and choose its folder; raises UsageError on bad input."""
     if steps <= 0:
         raise UsageError(f"--steps must be a positive number of env steps, got {steps}")
@@ -263,7 +272,8 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
         raise UsageError(f"{problem} (env {env})")
     if out is not None:
         run_dir = Path(out)
-        check_out_folder(run_dir)
+        if not resume:
+            check_out_folder(run_dir)
     else:
         run_dir = _unique_run_dir(Path(runs_root) / env.replace("/", "_") / agent, seed)
         check_out_folder(run_dir, flag="--out (the default is under the working folder)")
@@ -285,7 +295,8 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                    eval_episodes, env_maker, progress=progress, tensorboard=tensorboard,
                    threshold=threshold, backup_maker=backup_maker, envs=envs, device=device,
                    vector=vector, env_options=dict(env_options or {}),
-                   env_imports=tuple(env_imports), vector_kwargs=dict(vector_kwargs or {}))
+                   env_imports=tuple(env_imports), vector_kwargs=dict(vector_kwargs or {}),
+                   resume=resume)
 
 
 @dataclass
@@ -338,12 +349,13 @@ class _Progress:
 
 
 class _TensorBoard:
-    def __init__(self, enabled: bool, log_dir: Path):
+    def __init__(self, enabled: bool, log_dir: Path, purge_step: int | None = None):
         self.writer = None
         if enabled:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.writer = SummaryWriter(log_dir=str(log_dir))
+            # A resumed run drops the events past the step it resumes from.
+            self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
 
     def scalars(self, prefix: str, values: dict[str, float], step: int) -> None:
         if self.writer is not None:
@@ -367,22 +379,14 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     single_thread_torch()
     seed_everything(spec.seed)
     run_dir = spec.run_dir
+    resumed = _load_resume(spec) if spec.resume else None
     run_dir.mkdir(parents=True, exist_ok=True)
     config_dict = config_to_dict(spec.config)
-    (run_dir / "config.json").write_text(to_json({
-        "agent": spec.agent, "env": spec.env, "env_id": spec.env_id,
-        "env_options": spec.env_options, "env_imports": list(spec.env_imports),
-        "seed": spec.seed,
-        "steps": spec.steps, "envs": spec.envs, "vector": spec.vector, "device": spec.device,
-        "preset": spec.preset,
-        "eval_every": spec.eval_every,
-        "eval_episodes": spec.eval_episodes, "eval_seed": EVAL_SEED,
-        "reward_threshold": spec.threshold, "config": config_dict,
-        # Another CPU type can train the same seed to another policy: say which ran this.
-        "kernels": kernel_record()}, indent=2) + "\n")
+    if resumed is None:
+        _write_config(spec, config_dict)
 
     # The run's envs (one by default) step together; evaluation has an env of its own.
-    env = make_vector_env(spec.make_env, spec.envs, spec.vector, spec.env_id,
+    env = make_vector_env(spec.make_recorded_env, spec.envs, spec.vector, spec.env_id,
                           spec.vector_kwargs)
     eval_env = spec.make_env()
     agent = AGENTS[spec.agent](env.single_observation_space, env.single_action_space,
@@ -391,19 +395,21 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     env.single_action_space.seed(spec.seed)
 
     # Each CSV is flushed with its header and at every evaluation: a run killed outright
-    # (kill -9, the machine's power) keeps every row up to its last evaluation.
-    metrics_fh = open(run_dir / "metrics.csv", "w", newline="")
+    # (kill -9, the machine's power) keeps every row up to its last evaluation. A resumed
+    # run keeps the rows up to its resume point and appends after them.
+    rows = resumed["rows"] if resumed else {"episodes": 0, "diagnostics": 0, "metrics": 0}
+    metrics_fh = _open_csv(run_dir / "metrics.csv", METRICS_COLUMNS, rows["metrics"])
     metrics_csv = csv.DictWriter(metrics_fh, fieldnames=METRICS_COLUMNS)
-    metrics_csv.writeheader()
-    episodes_fh = open(run_dir / "episodes.csv", "w", newline="")
+    episodes_fh = _open_csv(run_dir / "episodes.csv",
+                            ["step", "return", "length", "cost", "violated"], rows["episodes"])
     episodes_csv = csv.writer(episodes_fh)
-    episodes_csv.writerow(["step", "return", "length", "cost", "violated"])
-    diagnostics_fh = open(run_dir / "diagnostics.csv", "w", newline="")
+    diagnostics_fh = _open_csv(run_dir / "diagnostics.csv", ["step", "key", "value"],
+                               rows["diagnostics"])
     diagnostics_csv = csv.writer(diagnostics_fh)
-    diagnostics_csv.writerow(["step", "key", "value"])
     for fh in (metrics_fh, episodes_fh, diagnostics_fh):
         fh.flush()
-    tb = _TensorBoard(spec.tensorboard, run_dir / "tb")
+    tb = _TensorBoard(spec.tensorboard, run_dir / "tb",
+                      purge_step=resumed["step"] + 1 if resumed else None)
     progress = _Progress(spec.progress, spec.steps, f"{spec.agent} on {spec.env}")
 
     metrics: list[dict[str, float]] = []
@@ -417,7 +423,27 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     checkpoint_step: int | None = None
     status = "finished"
     stop_reason = None
+    evaluated = False  # in this vector step: the resume point is at its end
 
+    def snapshot() -> None:
+        """resume.pt: everything the loop needs to go on from the end of this vector step."""
+        payload = {
+            "format": RESUME_FORMAT, "step": step, "agent": capture(agent),
+            "rng": _global_rng_state(), "action_space": capture(env.single_action_space),
+            "envs": (capture(env.unwrapped) if spec.vector == "native"
+                     else capture(list(env.call("episode_record")))),
+            "obs": capture(obs), "loop": capture({
+                "episodes": episodes, "recent_returns": recent_returns,
+                "recent_costs": recent_costs, "train_episodes": train_episodes,
+                "log_sums": dict(log_sums), "log_counts": dict(log_counts),
+                "metrics": metrics, "checkpoint_step": checkpoint_step}),
+            "rows": {"metrics": len(metrics), "episodes": episode_rows,
+                     "diagnostics": diagnostic_rows},
+            "wall_s": time.perf_counter() - start}
+        save_atomically(run_dir / RESUME_FILE, payload)
+
+    episode_rows = rows["episodes"]
+    diagnostic_rows = rows["diagnostics"]
     def checkpoint() -> None:
         nonlocal checkpoint_step
         save_checkpoint(run_dir / "checkpoint.pt", agent=spec.agent, env=spec.env_id,
@@ -427,6 +453,8 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
         checkpoint_step = step
 
     def do_eval() -> None:
+        nonlocal evaluated
+        evaluated = True
         result = evaluate(agent, eval_env, spec.eval_episodes, EVAL_SEED, spec.agent, spec.env)
         s = result.summary(DEFAULT_EPSILON)
         wall = time.perf_counter() - start
@@ -435,6 +463,10 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
             "return_std": s["return_std"], "length_mean": s["length_mean"],
             "cost_mean": s["cost_mean"], "violations": s["violations"],
             "violation_rate": s["violation_rate"], "violation_bound": s["violation_bound"],
+            # The mean episode cost's interval and the upper end an expected-cost verdict reads.
+            "cost_ci_low": s.get("cost_ci_low", math.nan),
+            "cost_ci_high": s.get("cost_ci_high", math.nan),
+            "cost_bound": s.get("cost_bound", math.nan),
             "train_episodes": train_episodes,
             "train_return": float(np.mean(recent_returns)) if recent_returns else math.nan,
             "train_cost": float(np.mean(recent_costs)) if recent_costs else math.nan,
@@ -466,6 +498,18 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
         try:
             obs, _ = env.reset(seed=spec.seed)  # env i is seeded seed + i
             episodes = [EpisodeStats() for _ in range(spec.envs)]
+            if resumed is not None:
+                obs = _resume_into(spec, resumed, env, agent, obs)
+                loop = restore({"episodes": episodes, "log_sums": {}, "log_counts": {}},
+                               resumed["loop"])
+                episodes, metrics = loop["episodes"], loop["metrics"]
+                recent_returns, recent_costs = loop["recent_returns"], loop["recent_costs"]
+                train_episodes, checkpoint_step = loop["train_episodes"], loop["checkpoint_step"]
+                log_sums.update(loop["log_sums"])
+                log_counts.update(loop["log_counts"])
+                step = resumed["step"]
+                start -= resumed["wall_s"]
+                _set_global_rng_state(resumed["rng"])  # last: the set-up above draws none
             while step < spec.steps:
                 actions = [agent.act(obs[i], explore=True, env=i) for i in range(spec.envs)]
                 next_obs, rewards, terminated, truncated, infos = env.step(np.asarray(actions))
@@ -500,6 +544,7 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
                         train_episodes += 1
                         episodes_csv.writerow([step, episode.ret, episode.length, episode.cost,
                                                int(episode.violated)])
+                        episode_rows += 1
                         recent_returns.append(episode.ret)
                         recent_costs.append(episode.cost)
                         tb.scalars("train", {"episode_return": episode.ret,
@@ -509,12 +554,16 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
                         means = {k: log_sums[k] / log_counts[k] for k in log_sums}
                         tb.scalars("agent", means, step)
                         diagnostics_csv.writerows([step, k, f"{v:.6g}"] for k, v in means.items())
+                        diagnostic_rows += len(means)
                         log_sums.clear()
                         log_counts.clear()
                         progress.update(step, step / (time.perf_counter() - start))
                     if step % spec.eval_every == 0 or step == spec.steps:
                         do_eval()
                 obs = next_obs  # where an episode ended, its env's reset observation
+                if evaluated and step < spec.steps:
+                    snapshot()
+                    evaluated = False
         except _Stop as stop:
             status, stop_reason = stop.status, stop.reason
         except KeyboardInterrupt:
@@ -548,6 +597,8 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
             stop_reason = f"disk full at step {step:,}: {full.strerror or full}"
         summary = _summary(spec, status, step, metrics, time.perf_counter() - start,
                            stop_reason)
+        if status in ("finished", "pruned", "diverged"):  # nothing a resume would change
+            (run_dir / RESUME_FILE).unlink(missing_ok=True)
         try:
             _save_summary(spec, summary, metrics)
             saved = True
@@ -571,6 +622,104 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     if interrupts.pending and status != "interrupted":
         raise KeyboardInterrupt  # asked for while the folder was being completed; it is now
     return RunResult(spec, agent, status, step, metrics, summary)
+
+
+def _write_config(spec: RunSpec, config_dict: dict[str, Any]) -> None:
+    (spec.run_dir / "config.json").write_text(to_json({
+        "agent": spec.agent, "env": spec.env, "env_id": spec.env_id,
+        "env_options": spec.env_options, "env_imports": list(spec.env_imports),
+        "seed": spec.seed,
+        "steps": spec.steps, "envs": spec.envs, "vector": spec.vector, "device": spec.device,
+        "preset": spec.preset,
+        "eval_every": spec.eval_every,
+        "eval_episodes": spec.eval_episodes, "eval_seed": EVAL_SEED,
+        "reward_threshold": spec.threshold, "config": config_dict,
+        # Another CPU type can train the same seed to another policy: say which ran this.
+        "kernels": kernel_record()}, indent=2) + "\n")
+
+
+def _open_csv(path: Path, header: list[str], keep: int | None) -> Any:
+    """A CSV file to append rows to: new with its header, or (a resumed run) cut back to its
+    header and first ``keep`` rows, those written before the resume point."""
+    if not keep:
+        fh = open(path, "w", newline="")
+        csv.writer(fh).writerow(header)
+        return fh
+    with open(path, newline="") as old:
+        lines = old.readlines()[:keep + 1]
+    fh = open(path, "w", newline="")
+    fh.writelines(lines)
+    return fh
+
+
+def _global_rng_state() -> dict[str, Any]:
+    import random
+
+    import torch
+
+    state = {"python": capture(random.getstate()), "numpy": capture(np.random.get_state()),
+             "torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_global_rng_state(state: dict[str, Any]) -> None:
+    import random
+
+    import torch
+
+    random.setstate(restore(None, state["python"]))
+    np.random.set_state(restore(None, state["numpy"]))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def check_resumable(spec: RunSpec) -> None:
+    """A UsageError unless ``spec.run_dir`` holds a run that can go on (before any work)."""
+    _load_resume(spec)
+
+
+def _load_resume(spec: RunSpec) -> dict[str, Any]:
+    """The run folder's resume.pt, checked; a UsageError saying why a run cannot go on."""
+    import torch
+
+    path = spec.run_dir / RESUME_FILE
+    summary = spec.run_dir / "summary.json"
+    if not path.is_file():
+        if summary.is_file() and '"finished"' in summary.read_text():
+            raise UsageError(f"run {str(spec.run_dir)!r} has finished: nothing to resume")
+        raise UsageError(f"run {str(spec.run_dir)!r} has no {RESUME_FILE}: it stopped before "
+                         "its first evaluation (start it again) or was made before resume "
+                         "existed")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise UsageError(f"{str(path)!r} is unreadable: {str(exc).splitlines()[0][:120]}"
+                         ) from None
+    if not isinstance(payload, dict) or payload.get("format") != RESUME_FORMAT:
+        raise UsageError(f"{str(path)!r} is not a safedrl resume file")
+    return payload
+
+
+def _resume_into(spec: RunSpec, resumed: dict[str, Any], env: Any, agent: Agent,
+                 obs: np.ndarray) -> np.ndarray:
+    """Bring freshly made envs and agent to the resume point; the observations to act on."""
+    restore(agent, resumed["agent"])
+    restore(env.single_action_space, resumed["action_space"])
+    saved_obs = restore(None, resumed["obs"])
+    if spec.vector == "native":
+        restore(env.unwrapped, resumed["envs"])
+        return saved_obs
+    records = restore(None, resumed["envs"])
+    env.set_attr("pending_replay", list(records))
+    replayed = np.stack([np.asarray(o) for o in env.call("replay_pending")])
+    if not np.array_equal(replayed, np.asarray(saved_obs)):
+        print("safedrl: warning: the resumed envs do not reproduce the saved observations "
+              "(the env is not deterministic under replay); the run goes on from here, but "
+              "will not match one that never stopped", file=sys.stderr)
+    return replayed
 
 
 class _Interrupts:

@@ -3,6 +3,7 @@ controllers: every caller that needs aliases and shields gets them from here."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -11,6 +12,7 @@ from controllers import make_controller
 from envs import EnvMaker, make_env, resolve_env_id
 from envs.options import MAX_EPISODE_STEPS, make_kwargs
 from safedrl import training
+from safedrl.errors import UsageError
 from safedrl.training import RunSpec
 
 
@@ -38,4 +40,34 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                                 vector_kwargs=native, **options)
 
 
-__all__ = ["env_maker", "make_controller", "make_env", "prepare_run"]
+def prepare_resume(run_dir: str | Path, progress: bool = True,
+                   tensorboard: bool = True) -> RunSpec:
+    """The run in ``run_dir`` made ready to go on from its ``resume.pt``, with the settings its
+    ``config.json`` recorded (agent, env and its options, budget, seed, envs, device, config);
+    a UsageError if there is no such run."""
+    folder = Path(run_dir)
+    config_file = folder / "config.json"
+    if not config_file.is_file():
+        raise UsageError(f"--resume {str(folder)!r}: no config.json there; give the folder of "
+                         "a run that `safedrl train` started")
+    try:
+        config = json.loads(config_file.read_text())
+        options = {"agent": config["agent"], "env": config["env"], "steps": config["steps"],
+                   "seed": config["seed"], "overrides": config["config"]}
+    except (ValueError, KeyError, TypeError) as exc:
+        raise UsageError(f"--resume {str(folder)!r}: its config.json is malformed ({exc})"
+                         ) from None
+    spec = prepare_run(options["agent"], options["env"], options["steps"], options["seed"],
+                       options["overrides"], None, folder,
+                       eval_every=config.get("eval_every"),
+                       eval_episodes=config.get("eval_episodes", 10), progress=progress,
+                       tensorboard=tensorboard, envs=config.get("envs", 1),
+                       device=config.get("device", "cpu"),
+                       vector=config.get("vector", "auto"),
+                       env_options=config.get("env_options") or {},
+                       imports=config.get("env_imports") or (), resume=True)
+    training.check_resumable(spec)
+    return spec
+
+
+__all__ = ["env_maker", "make_controller", "make_env", "prepare_resume", "prepare_run"]

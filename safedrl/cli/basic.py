@@ -6,6 +6,7 @@ import argparse
 import math
 import sys
 import textwrap
+from typing import Any
 
 from safedrl.cli.common import add_env_options, add_training_options, count, env_sets, overrides
 
@@ -19,9 +20,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     lst.set_defaults(func=cmd_list)
 
     t = sub.add_parser("train", help="train an agent on an env")
-    t.add_argument("agent")
-    t.add_argument("env", help="an alias (see `safedrl list`) or any gymnasium id")
-    t.add_argument("--steps", type=count, required=True, help="env steps budget")
+    t.add_argument("agent", nargs="?")
+    t.add_argument("env", nargs="?", help="an alias (see `safedrl list`) or any gymnasium id")
+    t.add_argument("--steps", type=count, help="env steps budget (required)")
+    t.add_argument("--resume", metavar="RUN_DIR",
+                   help="go on with an interrupted run (Ctrl-C, SIGTERM, kill -9) from its last "
+                   "evaluation to its budget, with the settings its config.json recorded")
     t.add_argument("--seed", type=int, default=0)
     add_training_options(t, "--steps")
     add_env_options(t)
@@ -109,14 +113,33 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from safedrl.app import prepare_run, train
+    from safedrl.app.bind import prepare_resume
+    from safedrl.errors import UsageError
 
+    if args.resume:
+        given = [flag for flag, value in (("AGENT", args.agent), ("ENV", args.env),
+                                          ("--steps", args.steps), ("--set", args.sets),
+                                          ("--env-set", args.env_sets),
+                                          ("--preset", args.preset), ("--out", args.out))
+                 if value]
+        if given:
+            raise UsageError(f"--resume takes the run's own settings from its config.json; "
+                             f"drop {', '.join(given)}")
+        spec = prepare_resume(args.resume, progress=not args.quiet,
+                              tensorboard=not args.no_tensorboard)
+        return _report(train(spec), spec)
+    if args.agent is None or args.env is None or args.steps is None:
+        raise UsageError("train needs AGENT, ENV and --steps (or --resume RUN_DIR)")
     spec = prepare_run(args.agent, args.env, args.steps, args.seed, overrides(args.sets),
                        args.preset, args.out, eval_every=args.eval_every,
                        eval_episodes=args.eval_episodes, progress=not args.quiet,
                        tensorboard=not args.no_tensorboard, envs=args.envs,
                        device=args.device, vector=args.vector,
                        env_options=env_sets(args.env_sets), imports=args.imports)
-    result = train(spec)
+    return _report(train(spec), spec)
+
+
+def _report(result: Any, spec: Any) -> int:
     final = result.summary["final_eval"] or {}
     conv = result.summary["interactions_to_convergence"]
     if result.summary.get("stop_reason"):
@@ -126,6 +149,10 @@ def cmd_train(args: argparse.Namespace) -> int:
           f"{final.get('cost_mean', math.nan):.2f}, P(violation) ≤ "
           f"{final.get('violation_bound', math.nan):.3f}; interactions to convergence "
           f"({spec.threshold}): {conv if conv is not None else 'not reached'}")
+    if getattr(spec.config, "constraint", "chance") == "expected_cost":
+        print(f"expected-cost constraint: mean episode cost {final.get('cost_mean', math.nan):.2f}"
+              f", upper 95 % bound {final.get('cost_bound', math.nan):.2f} against cost_limit "
+              f"{spec.config.cost_limit:g}")
     print(f"run folder: {spec.run_dir}")
     return {"interrupted": 130, "diverged": 1}.get(result.status, 0)
 
