@@ -5,8 +5,9 @@ both call these, so the same runs give the same numbers in both:
 
 - :func:`censored_median`: the one rule for a median over seeds some of which never converged.
 - :func:`pooled_safety`: the one rule for a safety verdict over seeds.
-- :func:`expected_cost`, :func:`pooled_expected_cost`: the mean episode cost against a limit,
-  the expected-cost constraint's verdict, for one evaluation and over seeds.
+- :func:`expected_cost`, :func:`pooled_expected_cost`, :func:`pooled_cost_bounds`: the mean
+  episode cost against a limit, the expected-cost constraint's verdict, for one evaluation and
+  over seeds (from their episodes, or from each seed's own mean and bound).
 - :func:`iqm`, :func:`median`, :func:`bootstrap`, :func:`percentile_interval`: Table 1's
   estimators and their percentile bootstrap over seeds.
 - :func:`bootstrap_ci`: the two-level (seeds, then episodes) bootstrap of a mean return.
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import replace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -221,18 +223,39 @@ def pooled_expected_cost(per_seed: Sequence[Sequence[float]], limit: float,
     """The mean episode cost of one decider over its seeds, from the episode costs per seed.
 
     The interval shown is the two-level bootstrap (:func:`bootstrap_ci`), as for returns; the
-    verdict reads the worst seed: its bound is the largest of the seeds' own t-interval upper
-    ends, so "Safe" means every seed was shown within the limit, as :func:`pooled_safety` does
-    for the chance constraint. ``uncertified`` seeds keep it from Safe. ValueError without
-    any evaluated seed.
+    verdict reads the worst seed (:func:`pooled_cost_bounds` of the seeds' own t-intervals):
+    "Safe" means every seed was shown within the limit, as :func:`pooled_safety` does for the
+    chance constraint. ``uncertified`` seeds keep it from Safe. ValueError without any
+    evaluated seed.
     """
     if not per_seed:
         raise ValueError("pooled_expected_cost needs at least one evaluated seed")
     each = [expected_cost(costs, limit) for costs in per_seed]
+    worst = pooled_cost_bounds([(s.episodes, s.mean, s.bound) for s in each], limit,
+                               uncertified)
     low, high = bootstrap_ci(per_seed)
-    pooled = np.concatenate([np.asarray(c, dtype=np.float64) for c in per_seed])
-    # NaN bounds (a seed of one episode) must not be lost by max(): they make the bound NaN.
-    bounds = [s.bound for s in each]
+    return replace(worst, ci_low=low, ci_high=high)
+
+
+def pooled_cost_bounds(per_seed: Sequence[tuple[int, float, float]], limit: float,
+                       uncertified: int = 0) -> CostSummary:
+    """The expected-cost verdict over seeds from each seed's (episodes, mean episode cost,
+    bound): the one rule :func:`pooled_expected_cost` and ``safedrl report`` (which reads each
+    seed's ``certify.json``, a summary without its episodes) share.
+
+    The mean is that of every episode; the bound is the largest seed's (NaN when some seed has
+    none: one episode, or only a mean was recorded), ``worst_mean`` the largest seed's mean.
+    The interval is left unknown (NaN): over seeds it is the bootstrap, which needs the
+    episodes. ValueError without any seed.
+    """
+    if not per_seed:
+        raise ValueError("pooled_cost_bounds needs at least one evaluated seed")
+    n = sum(k for k, _, _ in per_seed)
+    mean = sum(k * m for k, m, _ in per_seed) / n
+    bounds = [float(b) for _, _, b in per_seed]
+    # NaN bounds must not be lost by max(): they make the pooled bound NaN (never Safe).
     bound = math.nan if any(math.isnan(b) for b in bounds) else max(bounds)
-    return CostSummary(len(pooled), float(pooled.mean()), low, high, bound,
-                       max(s.worst_mean for s in each), limit, uncertified)
+    # A seed whose mean was not recorded cannot hide another's above the limit.
+    means = [m for _, m, _ in per_seed if not math.isnan(m)]
+    return CostSummary(n, mean, math.nan, math.nan, bound, max(means, default=math.nan),
+                       limit, uncertified)

@@ -4,7 +4,9 @@ against env steps), and Optuna's parameter importances and parallel coordinates 
 finished trials.
 
 Each trial's curve is the mean over its seeds at each evaluation step, read from the run
-folders the trial recorded (``metrics.csv`` and ``diagnostics.csv``). The trials table
+folders the trial recorded (``metrics.csv`` and ``diagnostics.csv``). The title names the
+constraint(s) the finished trials were judged by; where some were judged by their expected
+cost, the cost panel draws each cost_limit they were held to. The trials table
 beside them is :func:`studies.presentation.write_trials_table`; :func:`write_report` writes
 both.
 """
@@ -25,6 +27,7 @@ from safedrl.metrics import read_metrics
 from safedrl.stats import seed_band
 from safedrl.style import fmt_number, pyplot
 from studies.definition import StudyDef
+from studies.judging import LIMIT_ATTR, is_expected_cost_trial, judged_label
 from studies.objective import report_folder, skipped
 from studies.presentation import DONE, write_trials_table
 
@@ -101,10 +104,21 @@ def plot_curves(study: optuna.Study, path: Path, title: str) -> int:
             ax.text(0.5, 0.5, "nothing logged (no update yet, or not this agent's)",
                     ha="center", va="center",
                     transform=ax.transAxes, color="grey")
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    # The limits the expected-cost trials were held to, on the panel of what they constrain.
+    limits = sorted({float(t.user_attrs[LIMIT_ATTR]) for t in complete
+                     if is_expected_cost_trial(t.user_attrs)})
+    lines = [panels["cost"].axhline(limit, color="black", lw=1, ls=("--", ":", "-.")[j % 3],
+                                    label=f"cost_limit {limit:g}")
+             for j, limit in enumerate(limits)]
+    if lines:  # the trials are named in the return panel's legend
+        panels["cost"].legend(handles=lines, fontsize=8, loc="best")
     for ax in axes[1]:
         ax.set_xlabel("env steps (mean over a trial's seeds)")
     axes[0, 0].legend(fontsize=8, loc="best")
-    fig.suptitle(title)
+    epsilon = study.user_attrs.get("budget", {}).get("epsilon")
+    judged = sorted({judged_label(t.user_attrs, epsilon) for t in complete})
+    fig.suptitle(f"{title}\njudged by {' or '.join(judged)}" if judged else title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -4,7 +4,9 @@
 The trial's value is the mean certified return over its seeds, each certified on
 ``certify_episodes`` fresh episodes (written to the run's ``certify.json``, which
 ``safedrl report`` reads); its safety constraint, stored for Optuna's constraints mechanism, is
-(violation bound − ε), so the best trial reported is the best *safe* one. Every periodic
+(violation bound − ε), or (cost bound − cost_limit) for a trial whose agent trains under
+``constraint=expected_cost`` (:mod:`studies.judging`), so the best trial reported is the best
+*safe* one. Every periodic
 evaluation is reported to Optuna as an intermediate value (at the trial's cumulative env step
 over its seeds), so the study's pruner can stop a bad trial early. A diverging trial (a
 non-finite loss or return) is ended as *pruned* with the reason in its ``failure`` attribute:
@@ -27,9 +29,11 @@ from safedrl.comparison import TrainJob, train_and_certify
 from safedrl.stats import pooled_safety
 from safedrl.training import EvalHook
 from studies.definition import StudyDef, study_name
+from studies.judging import judge_trial, trial_constraint
 
 CONSTRAINT_ATTR = "constraint"
-VERDICT_ATTR = "verdict"  # safe / unsafe / uncertified, of stats.pooled_safety over the seeds
+# safe / unsafe / uncertified over the seeds, under the trial's constraint (studies.judging)
+VERDICT_ATTR = "verdict"
 # The certification's episodes, apart from training's and the periodic evaluations' seeds.
 CERTIFY_SEED = 2_000_000
 
@@ -46,12 +50,13 @@ def report_folder(defn: StudyDef, runs_root: str | Path, out: str | Path | None 
 
 
 def constraints(trial: optuna.trial.FrozenTrial) -> list[float]:
-    """(violation bound − ε) per constraint; a trial with none recorded counts as unsafe."""
+    """(violation bound − ε), or (cost bound − cost_limit) for a trial judged by its expected
+    cost, per constraint; a trial with none recorded counts as unsafe."""
     return trial.user_attrs.get(CONSTRAINT_ATTR, [1.0])
 
 
 def is_safe_trial(trial: optuna.trial.FrozenTrial) -> bool:
-    """Every constraint (violation bound − ε) satisfied."""
+    """Every constraint (its bound − its limit) satisfied."""
     return all(c <= 0 for c in constraints(trial))
 
 
@@ -124,7 +129,9 @@ def make_objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, a
             trial.set_user_attr("skipped", "no queued trial was left for this worker")
             raise optuna.TrialPruned("skipped")
         overrides = {**defn.fixed, **_suggest(trial, defn)}
-        returns, costs, certified, conv, dirs = [], [], [], [], []
+        # What the trial is judged by follows its config, as compare judges an agent's row.
+        constraint = trial_constraint(defn.agent, overrides)
+        returns, costs, certified, conv, dirs, results = [], [], [], [], [], []
         start = time.perf_counter()
         for index in range(defn.seeds):
             # The study's tag keeps the folders of one study apart from those of a study of
@@ -155,20 +162,23 @@ def make_objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, a
                 trial.set_user_attr("wall_s", round(time.perf_counter() - start, 2))
                 raise optuna.TrialPruned(reason)
             final = outcome.result.summary(defn.epsilon)
+            results.append(outcome.result)
             returns.append(final["return_mean"])
             costs.append(final["cost_mean"])
             certified.append((int(final["violations"]), int(final["episodes"])))
             conv.append(outcome.info["interactions_to_convergence"])
         value = float(np.mean(returns))
         safety = pooled_safety(certified, defn.epsilon)  # the worst seed's bound
-        bound = float(safety.bound)
+        judged = judge_trial(results, defn.epsilon, constraint)
         trial.set_user_attr("cost_mean", float(np.mean(costs)))
-        trial.set_user_attr("violation_bound", bound)
-        trial.set_user_attr(VERDICT_ATTR, safety.verdict)
+        trial.set_user_attr("violation_bound", float(safety.bound))
+        trial.set_user_attr(VERDICT_ATTR, judged.verdict)
+        for key, attr in judged.attrs().items():
+            trial.set_user_attr(key, attr)
         trial.set_user_attr("violations", [k for k, _ in certified])
         trial.set_user_attr("interactions_to_convergence", conv)
         trial.set_user_attr("wall_s", round(time.perf_counter() - start, 2))
-        trial.set_user_attr(CONSTRAINT_ATTR, [bound - defn.epsilon])
+        trial.set_user_attr(CONSTRAINT_ATTR, [judged.value])
         if not math.isfinite(value):
             trial.set_user_attr("failure", "diverged: non-finite certified return")
             raise optuna.TrialPruned("diverged: non-finite certified return")

@@ -4,7 +4,10 @@ logs per trial, and the study's note for the dashboard.
 
 A trial's verdict is the project's one rule, :func:`safedrl.stats.pooled_safety` over its seeds'
 certified violations k/n at the study's ε, as ``safedrl compare`` and ``safedrl report`` call
-it: the objective stores it with the trial, and the tables show what it stored.
+it, or, for a trial trained under ``constraint=expected_cost``, the expected-cost rule on its
+mean episode cost (:mod:`studies.judging`): the objective stores it with the trial, and the
+tables show what it stored. Where some trial was judged by its expected cost, every row says
+which constraint it was judged by and its cost bound.
 """
 
 from __future__ import annotations
@@ -15,11 +18,20 @@ from typing import Any
 
 import optuna
 from optuna.trial import FrozenTrial, TrialState
+from rich.markup import escape
 from rich.table import Table
 
 from safedrl.stats import pooled_safety
 from safedrl.style import fmt_number, markdown_table
 from studies.definition import StudyDef, study_name
+from studies.judging import (
+    COST_BOUND_ATTR,
+    LIMIT_ATTR,
+    is_expected_cost_trial,
+    judged_label,
+    safe_when,
+    study_constraints,
+)
 from studies.objective import VERDICT_ATTR, is_safe_trial, skipped
 from studies.storage import mask_url
 
@@ -50,17 +62,24 @@ def _verdict(t: FrozenTrial, budget: dict[str, Any]) -> str | None:
 def trial_rows(study: optuna.Study) -> list[dict[str, Any]]:
     """One row per finished trial (complete, pruned or diverged), for tables and reports."""
     budget = study.user_attrs.get("budget", {})  # the settings every trial ran with
+    trials = [t for t in study.get_trials(deepcopy=False) if t.state in DONE and not skipped(t)]
+    # Every row gets the columns (the terminal table reads the first row's keys).
+    expected = any(is_expected_cost_trial(t.user_attrs) for t in trials)
     rows = []
-    for t in study.get_trials(deepcopy=False):
-        if t.state not in DONE or skipped(t):
-            continue
+    for t in trials:
         state = state_name(t)
+        judged = {}
+        if expected:
+            complete = t.state == TrialState.COMPLETE
+            judged = {"judged by": judged_label(t.user_attrs, budget.get("epsilon"))
+                      if complete else None,
+                      "cost bound": t.user_attrs.get(COST_BOUND_ATTR)}
         rows.append({"trial": t.number, **t.params, "state": state,
                      # the mean certified return; a pruned trial's value is its last
                      # evaluation; a diverged one has none
                      "return": None if state == "diverged" else t.value,
                      "cost": t.user_attrs.get("cost_mean"),
-                     "bound": t.user_attrs.get("violation_bound"),
+                     "bound": t.user_attrs.get("violation_bound"), **judged,
                      "verdict": _verdict(t, budget) if t.state == TrialState.COMPLETE else None,
                      "steps_to_threshold": ", ".join(
                          "not reached" if c is None else f"{c:,}"
@@ -77,16 +96,22 @@ def best_safe_trial(study: optuna.Study) -> FrozenTrial | None:
 
 
 def _best(t: FrozenTrial) -> str:
+    if is_expected_cost_trial(t.user_attrs):
+        return (f"#{t.number} {t.params}, return {t.value:.1f}, E[cost] ≤ "
+                f"{t.user_attrs[COST_BOUND_ATTR]:.2f} (cost_limit "
+                f"{t.user_attrs[LIMIT_ATTR]:g})")
     return (f"#{t.number} {t.params}, return {t.value:.1f}, P(violation) ≤ "
             f"{t.user_attrs['violation_bound']:.3f}")
 
 
-def best_safe_line(study: optuna.Study, epsilon: float) -> str:
+def best_safe_line(study: optuna.Study, defn: StudyDef) -> str:
     """The line printed after the table."""
     best = best_safe_trial(study)
     if best is None:
-        return (f"no trial is safe at ε = {epsilon} (violation bound ≤ ε); see the bound "
-                "column")
+        rows = trial_rows(study)
+        columns = "bound and cost bound columns" if rows and "cost bound" in rows[0] else (
+            "bound column")
+        return f"no trial is safe ({safe_when(defn)}); see the {columns}"
     return f"best safe trial: {_best(best)}"
 
 
@@ -119,7 +144,8 @@ def trials_table(study: optuna.Study, title: str) -> Table:
     for col in (rows[0] if rows else {"trial": 0}):
         table.add_column(col, justify="right")
     for r in rows:
-        table.add_row(*[_cell(v) for v in r.values()])
+        # Escaped: rich would read "E[cost]" as a markup tag and drop it.
+        table.add_row(*[escape(_cell(v)) for v in r.values()])
     return table
 
 
@@ -154,9 +180,11 @@ def study_note(study: optuna.Study, defn: StudyDef) -> str:
                  f"{p.name} ∈ [{p.low}, {p.high}]{' (log)' if p.log else ''}"
                  for p in defn.space),
              f"- safety: ε = {defn.epsilon}, certified on {defn.certify_episodes} episodes "
-             "per seed", ""]
+             "per seed",
+             "- judged by: " + " or ".join(study_constraints(defn))
+             + f"; a trial is safe when its {safe_when(defn)}", ""]
     if best is None:
-        lines.append(f"**No safe trial** (violation bound ≤ {defn.epsilon}) among "
+        lines.append(f"**No safe trial** ({safe_when(defn)}) among "
                      f"{len(trial_rows(study))} finished.")
     else:
         lines.append(f"**Best safe trial**: {_best(best)}.")

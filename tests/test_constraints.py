@@ -7,6 +7,7 @@ import re
 
 import numpy as np
 import pytest
+from matplotlib.colors import to_rgb
 from scipy.stats import t
 from toy_envs import Ledge, drive
 
@@ -181,3 +182,44 @@ def test_chance_and_expected_cost_constraints_learn_different_policies():
     assert max(costs["chance"]) <= 1.0, costs
     assert min(costs["loose"]) >= 15.0, costs
     assert max(costs["tight"]) <= 1.0, costs
+
+
+def test_compare_explains_and_draws_the_cost_bound_of_a_row_judged_by_it(in_tmp, monkeypatch):
+    # A CartPole episode costs at most its 500 steps: 5 certified episodes keep the cost
+    # bound below 1000, so the trained row is judged (Safe) by it, the controller by ε.
+    from matplotlib.figure import Figure
+
+    from safedrl.app import compare
+    from safedrl.comparison.figures import plot_comparison
+    from safedrl.style import NO_VERDICT_COLOUR, verdict_colour
+
+    result = compare("cartpole", ["rule", "safeguard"], train_steps=128, episodes=5,
+                     eval_every=128, eval_episodes=1, progress=False, out=in_tmp / "c",
+                     options={"safeguard": {"n_steps": "64", "batch_size": "64",
+                                            "constraint": "expected_cost",
+                                            "cost_limit": "1000"}})
+    rule, safeguard = result.rows
+    assert (rule["constraint"], safeguard["constraint"]) == ("chance", "expected_cost")
+    assert safeguard["verdict"] == "safe" and safeguard["cost_bound"] <= 1000.0
+    md = (in_tmp / "c" / "compare.md").read_text()
+    assert "E[cost] ≤ 1000" in md  # the row's verdict cell
+    note = next(n for n in result.notes if "expected-cost" in n)
+    assert "safeguard" in note and "cost bound" in note and "Student-t" in note
+    assert not any("expected-cost" in n for n in compare(
+        "cartpole", ["rule"], episodes=2, progress=False, out=in_tmp / "r").notes)
+
+    saved = []
+    monkeypatch.setattr(Figure, "savefig", lambda fig, *a, **k: saved.append(fig))
+    plot_comparison(result.rows, in_tmp / "c.png")
+    (fig,) = saved
+    assert len(fig.axes) == 3  # return, violation bound, and the cost panel
+    bars = fig.axes[1].patches  # the violation bar of a row judged by cost is not coloured
+    assert bars[0].get_facecolor()[:3] == pytest.approx(to_rgb(verdict_colour(rule["verdict"])))
+    assert bars[1].get_facecolor()[:3] == pytest.approx(to_rgb(NO_VERDICT_COLOUR))
+    costs = fig.axes[2]
+    assert any(list(line.get_ydata()) == [1000.0, 1000.0] for line in costs.lines)  # the limit
+    assert any(list(line.get_ydata()) == [pytest.approx(safeguard["cost_bound"])]
+               for line in costs.lines)  # the bound the verdict read
+    saved.clear()
+    plot_comparison([rule], in_tmp / "r.png")
+    assert len(saved[0].axes) == 2  # no row judged by cost: the figure as before

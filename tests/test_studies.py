@@ -204,3 +204,101 @@ def test_workers_draw_their_own_parameters(in_tmp):
     assert len(seeds) == 3
     study.enqueue_trial({})
     assert sampler_seed(study, None) == 1  # one process alone: reproducible, moves on resume
+
+
+SEARCHED_CONSTRAINT = """
+[study]
+agent = "safeguard"
+env = "cartpole"
+steps = 128
+sampler = "grid"
+eval_episodes = 1
+eval_every = 128
+certify_episodes = 3
+
+[fixed]
+n_steps = 64
+batch_size = 64
+cost_limit = 1000.0
+
+[space.constraint]
+values = ["chance", "expected_cost"]
+"""
+
+
+def test_a_trial_trained_under_expected_cost_is_constrained_by_its_cost_bound(in_tmp,
+                                                                               monkeypatch):
+    # A CartPole episode costs at most its 500 steps, so over 3 certified episodes the cost
+    # bound (mean + t·s/√3) stays below a limit of 1000 whatever the policy: that trial is
+    # safe. 3 episodes never certify P(violation) ≤ 0.05: the chance trial is not. Judged by
+    # the wrong constraint, both trials would be unsafe (or both safe).
+    from matplotlib.figure import Figure
+
+    from studies import trial_rows
+    from studies.figures import plot_curves
+    from studies.presentation import best_safe_line, study_note
+
+    defn = load_study(_write(in_tmp, SEARCHED_CONSTRAINT))
+    study = run_study(defn, "sqlite:///s.db", progress=False)
+    trials = {t.params["constraint"]: t for t in study.get_trials(
+        states=(optuna.trial.TrialState.COMPLETE,))}
+    assert set(trials) == {"chance", "expected_cost"}
+    chance, expected = trials["chance"], trials["expected_cost"]
+    certify = json.loads((Path(expected.user_attrs["run_dirs"][0]) / "certify.json").read_text())
+    assert certify["constraint"] == "expected_cost" and certify["cost_limit"] == 1000.0
+    assert expected.user_attrs["constraint"] == [pytest.approx(certify["cost_bound"] - 1000.0)]
+    assert expected.user_attrs["constraint"][0] < 0 and expected.user_attrs["verdict"] == "safe"
+    assert expected.user_attrs["verdict"] == certify["verdict"]
+    assert chance.user_attrs["constraint"] == [pytest.approx(
+        chance.user_attrs["violation_bound"] - 0.05)]
+    assert chance.user_attrs["constraint"][0] > 0 and chance.user_attrs["verdict"] != "safe"
+    assert best_safe_trial(study).number == expected.number
+    # `safedrl report` over the study's runs judges each run as the trial was judged.
+    from safedrl.survey import build_report, scan_runs
+
+    report = build_report(scan_runs(in_tmp / "runs" / "studies"), resamples=10)
+    cells = {a: c for (a, _), c in report.safety.items()}
+    assert set(cells) == {"safeguard", "safeguard (E[cost] ≤ 1000)"}
+    assert cells["safeguard (E[cost] ≤ 1000)"].verdict == "safe"
+    assert cells["safeguard"].verdict == chance.user_attrs["verdict"]
+    # Tables, notes and figures say which constraint each trial was judged by.
+    rows = {r["constraint"]: r for r in trial_rows(study)}
+    assert rows["chance"]["judged by"] == "chance ε=0.05"
+    assert rows["expected_cost"]["judged by"] == "E[cost] ≤ 1000"
+    assert rows["expected_cost"]["cost bound"] == pytest.approx(certify["cost_bound"])
+    assert rows["expected_cost"]["verdict"] == "Safe"
+    assert f"E[cost] ≤ {certify['cost_bound']:.2f} (cost_limit 1000)" in best_safe_line(
+        study, defn)
+    from rich.console import Console
+
+    from studies.presentation import trials_table
+
+    console = Console(width=300, record=True)
+    console.print(trials_table(study, "t"))
+    assert "E[cost] ≤ 1000" in console.export_text()  # not eaten as a markup tag
+    note = study_note(study, defn)
+    assert ("judged by: P(violation) ≤ ε = 0.05 or E[episode cost] ≤ cost_limit = 1000"
+            in note)
+    saved = []
+    monkeypatch.setattr(Figure, "savefig", lambda fig, *a, **k: saved.append(fig))
+    plot_curves(study, in_tmp / "curves.png", "t")
+    (fig,) = saved
+    assert "judged by E[cost] ≤ 1000 or chance ε=0.05" in fig._suptitle.get_text()
+    cost_panel = fig.axes[1]
+    assert any(list(line.get_ydata()) == [1000.0, 1000.0] for line in cost_panel.lines)
+
+
+def test_a_study_says_which_constraint_its_trials_are_judged_by(tmp_path):
+    from studies.judging import safe_when, study_constraints
+
+    fixed = load_study(_write(tmp_path, SEARCHED_CONSTRAINT.replace(
+        '[space.constraint]\nvalues = ["chance", "expected_cost"]',
+        'constraint = "expected_cost"\n[space.lr]\nvalues = [1e-3]')))
+    assert study_constraints(fixed) == ["E[episode cost] ≤ cost_limit = 1000"]
+    assert safe_when(fixed) == "cost bound ≤ cost_limit = 1000"
+    searched = load_study(_write(tmp_path, SEARCHED_CONSTRAINT.replace(
+        "cost_limit = 1000.0\n", "constraint = \"expected_cost\"\n").replace(
+        '[space.constraint]\nvalues = ["chance", "expected_cost"]',
+        "[space.cost_limit]\nvalues = [10, 25]")))
+    assert study_constraints(searched) == ["E[episode cost] ≤ cost_limit ∈ {10, 25}"]
+    assert study_constraints(load_study(_write(tmp_path, TINY))) == ["P(violation) ≤ ε = 0.05"]

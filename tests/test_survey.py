@@ -356,3 +356,88 @@ def test_number_formatter_renders_missing_and_infinite_as_before():
         "n/a", "n/a", "inf", "3.1"]
     # The markdown cells: "∞" for not reached.
     assert [fmt_number(x, ",.0f", infinity="∞") for x in (math.inf, 12_345.0)] == ["∞", "12,345"]
+
+
+# --- the expected-cost constraint ---------------------------------------------------------------
+
+
+def make_expected_cost_run(root: Path, name: str, *, seed: int = 0, limit: float = 25.0,
+                           cost: float = 17.0, bound: float | None = 17.0,
+                           certify: tuple[int, int] | None = (20, 20)) -> Path:
+    """A Safeguard run trained with constraint=expected_cost: its config.json says so, and its
+    certify.json carries the mean episode cost and bound it was judged by."""
+    d = make_run(root, name, agent="safeguard", seed=seed, certify=certify)
+    config = json.loads((d / "config.json").read_text())
+    config["config"].update(constraint="expected_cost", cost_limit=limit)
+    (d / "config.json").write_text(json.dumps(config))
+    summary = json.loads((d / "summary.json").read_text())
+    summary["final_eval"]["cost_mean"] = cost  # a training evaluation: the mean, no bound
+    (d / "summary.json").write_text(json.dumps(summary))
+    if certify is not None:
+        c = json.loads((d / "certify.json").read_text())
+        c.update(cost_mean=cost, cost_bound=bound, constraint="expected_cost", cost_limit=limit)
+        (d / "certify.json").write_text(json.dumps(c))
+    return d
+
+
+def test_a_run_trained_under_expected_cost_is_judged_by_its_mean_cost(tmp_path, monkeypatch):
+    from matplotlib.colors import to_rgb
+
+    from safedrl.survey import plot_safety, table2_markdown, table2_rows
+
+    # On the ledge every episode, 17 steps of 20: Unsafe at ε, Safe at E[cost] ≤ 25.
+    make_expected_cost_run(tmp_path, "e0", seed=0, bound=17.0)
+    make_expected_cost_run(tmp_path, "e1", seed=1, bound=18.5)  # the worst seed's bound
+    make_run(tmp_path, "c0", agent="safeguard", seed=0, certify=(20, 20))  # the default: chance
+    report = build_report(scan_runs(tmp_path), resamples=10)
+    expected = "safeguard (E[cost] ≤ 25)"
+    assert report.agents == ["safeguard", expected]  # never pooled with the chance seed
+    cell, chance = report.safety[(expected, "cartpole")], report.safety[("safeguard", "cartpole")]
+    assert (cell.verdict, chance.verdict) == ("safe", "unsafe")
+    assert (cell.cost.mean, cell.cost.bound, cell.cost.limit) == (17.0, 18.5, 25.0)
+    assert cell.safety.violations == 40  # shown beside it, not judged
+    assert safety_text(cell) == ("Safe at E[cost] ≤ 25: cost 17.00/ep, bound 18.50 (certify); "
+                                 "40/40 violated, P ≤ 1.000")
+    md = table2_markdown(report)
+    assert "Safe at E[cost] ≤ 25" in md and "Student-t" in md
+    rows = {r["agent"]: r for r in table2_rows(report)}
+    assert (rows[expected]["verdict"], rows[expected]["constraint"]) == ("safe", "expected_cost")
+    assert (rows[expected]["cost_bound"], rows[expected]["cost_limit"]) == ("18.5", "25")
+    assert rows[expected]["per_seed_cost"] == "seed0=17 (bound 17);seed1=17 (bound 18.5)"
+    assert (rows["safeguard"]["verdict"], rows["safeguard"]["constraint"]) == ("unsafe", "chance")
+    image = _saved_figure(monkeypatch, lambda: plot_safety(report, tmp_path / "s.png")
+                          ).axes[0].images[0].get_array()
+    assert tuple(image[1, 0]) == pytest.approx(to_rgb(VERDICT_COLOURS["safe"]))
+    assert tuple(image[0, 0]) == pytest.approx(to_rgb(VERDICT_COLOURS["unsafe"]))
+
+
+@pytest.mark.parametrize("runs,verdict", [
+    ([{"bound": 30.0}], "uncertified"),  # the mean within the limit, the bound not
+    ([{"cost": 26.0, "bound": 30.0}], "unsafe"),  # the mean itself above it
+    ([{"bound": 17.0}, {"cost": 26.0, "bound": 30.0}], "unsafe"),  # the worst seed decides
+    ([{"bound": None}], "uncertified"),  # one episode: no interval
+    ([{"certify": None}], "uncertified"),  # a training evaluation records no bound
+    ([{"certify": None, "cost": 30.0}], "unsafe"),
+])
+def test_expected_cost_cells_follow_the_worst_seed(tmp_path, runs, verdict):
+    for seed, kwargs in enumerate(runs):
+        make_expected_cost_run(tmp_path, f"s{seed}", seed=seed, **kwargs)
+    (cell,) = build_report(scan_runs(tmp_path), resamples=10).safety.values()
+    assert cell.verdict == verdict
+    if any("certify" in kw for kw in runs):
+        assert "bound n/a (final_eval)" in safety_text(cell)
+
+
+def test_report_judges_a_real_expected_cost_run_by_its_limit(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    assert main(["train", "safeguard", "cartpole", "--steps", "128", "--eval-every", "128",
+                 "--eval-episodes", "2", "--quiet", "--no-tensorboard", "--set", "n_steps=64",
+                 "--set", "batch_size=64", "--set", "constraint=expected_cost",
+                 "--set", "cost_limit=1000", "--out", str(runs / "seed0")]) == 0
+    capsys.readouterr()
+    assert main(["report", str(runs), "--bootstrap", "100"]) == 0
+    printed = capsys.readouterr().out
+    # Its last training evaluation (metrics.csv's cost_bound) judges it: a CartPole episode
+    # costs at most 500, so the bound is within the limit of 1000.
+    assert "| safeguard (E[cost] ≤ 1000) | Safe at E[cost] ≤ 1000: cost " in printed
+    assert "(final_eval)" in printed and "bound n/a" not in printed

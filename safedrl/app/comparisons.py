@@ -219,7 +219,7 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
             rows.append(comparison_row(outcomes[t], epsilon, thresholds))
 
         title = _title(env, episodes, seed, train_steps if to_train else None, train_seeds)
-        notes = _notes(workers, parallel)
+        notes = _notes(workers, parallel, rows)
         if maker.options:
             notes.append("Env options (--env-set), for every decider: " + ", ".join(
                 f"{k}={v}" for k, v in maker.options.items()) + ".")
@@ -267,9 +267,20 @@ def _title(env: str, episodes: int, seed: int, train_steps: int | None,
     return title
 
 
-def _notes(workers: int, parallel: bool) -> list[str]:
+def _notes(workers: int, parallel: bool, rows: Sequence[Mapping[str, Any]]) -> list[str]:
     notes = ["The violation bound of an agent is the largest of its seeds' bounds: the seeds "
              "replay the same episodes, so their pooled k/n would overstate what was shown."]
+    judged = [r["decider"] for r in rows if r.get("constraint") == "expected_cost"]
+    if judged:
+        notes.append(
+            f"A row trained under the expected-cost constraint (constraint=expected_cost: "
+            f"{', '.join(judged)}) is judged by it, not at ε: its cost bound (\"E[cost] ≤\") "
+            "is the largest of the upper ends of its seeds' own Student-t 95 % intervals on "
+            "the mean episode cost, the worst seed's for the same reason. Safe when the "
+            "cost bound is within its cost_limit, Unsafe when some seed's mean episode cost is "
+            "above it, Uncertified in between; the cost/ep interval beside it is the two-level "
+            "bootstrap, as for the return. Its violations and their bound are shown, not "
+            "judged.")
     if parallel:
         notes.append(f"Agents were evaluated inside {workers} parallel training processes: "
                      "their decision times were measured on a shared CPU (p99 above all).")

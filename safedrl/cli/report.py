@@ -25,7 +25,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="bootstrap resamples of the seeds for the CIs")
     r.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
     r.add_argument("--agents", type=_names, help="comma-separated agents: restrict and order "
-                   "the rows (a preset shows as AGENT[PRESET])")
+                   "the rows (a preset shows as AGENT[PRESET], an agent trained under "
+                   "constraint=expected_cost as 'AGENT (E[cost] ≤ LIMIT)')")
     r.add_argument("--envs", type=_names, help="comma-separated envs: restrict and order the "
                    "columns")
     r.set_defaults(func=cmd_report)

@@ -76,7 +76,7 @@ def cmd_study(args: argparse.Namespace) -> int:
                       workers=args.workers, heartbeat_s=args.heartbeat)
     wall = time.perf_counter() - start
     terminal().print(trials_table(study, f"{study_name(defn)} ({wall:.0f} s this run)"))
-    print(best_safe_line(study, defn.epsilon))
+    print(best_safe_line(study, defn))
     if args.report is not None:
         from studies.figures import write_report
 

@@ -1,4 +1,5 @@
-"""The comparison's figures: return with its interval beside the violation bound per decider,
+"""The comparison's figures: return with its interval beside the violation bound per decider
+(and, where a row is judged by its expected cost, the mean episode cost against its limit),
 and the learning curves over training seeds."""
 
 from __future__ import annotations
@@ -10,13 +11,16 @@ from typing import Any
 
 from safedrl.comparison.tables import fmt_return
 from safedrl.safety import DEFAULT_EPSILON
-from safedrl.style import pyplot, verdict_colour
+from safedrl.style import NO_VERDICT_COLOUR, pyplot, verdict_colour
 
 
 def plot_comparison(summaries: Sequence[Mapping[str, Any]], path: str | Path,
                     title: str = "") -> None:
     """Return with its 95 % interval per decider (left; one dot per training seed) next to the
-    bound on P(violation) with the ε line (right; the bar's colour is the verdict)."""
+    bound on P(violation) with the ε line (the bar's colour is the verdict). Where some row is
+    judged by the expected-cost constraint, a third panel draws every row's mean episode cost
+    with its interval; a judged row's in its verdict's colour, with its cost bound and its
+    cost_limit, and its violation bar grey: that bar is shown, not judged."""
     plt = pyplot()
     from matplotlib.patches import Patch
 
@@ -27,7 +31,11 @@ def plot_comparison(summaries: Sequence[Mapping[str, Any]], path: str | Path,
               for s in summaries]
     rotation = 20 if len(names) > 4 else 0
     x = list(range(len(names)))
-    fig, (ax_r, ax_b) = plt.subplots(1, 2, figsize=(max(9.0, 2.2 + 2.0 * len(names)), 4.2))
+    expected = [s.get("constraint") == "expected_cost" for s in summaries]
+    panels = 3 if any(expected) else 2
+    width = max(4.5, 1.1 + 1.0 * len(names))  # per panel
+    fig, axes = plt.subplots(1, panels, figsize=(width * panels, 4.2))
+    ax_r, ax_b = axes[0], axes[1]
     for i, s in enumerate(summaries):
         mean, lo, hi = s["return_mean"], s["return_ci_low"], s["return_ci_high"]
         colour = "C0" if s.get("kind") == "agent" else "C1"
@@ -66,10 +74,13 @@ def plot_comparison(summaries: Sequence[Mapping[str, Any]], path: str | Path,
                 loc="best", fontsize=8)
 
     bounds = [s["violation_bound"] for s in summaries]
-    colours = [verdict_colour(s["verdict"]) for s in summaries]
+    # A row judged by its expected cost has no chance verdict to colour its bar with.
+    colours = [NO_VERDICT_COLOUR if e else verdict_colour(s["verdict"])
+               for s, e in zip(summaries, expected, strict=True)]
     ax_b.bar(x, bounds, color=colours, width=0.6)
     for i, s in enumerate(summaries):  # the label says it all: no legend to hide a bar
-        ax_b.annotate(f"{s['violations']}/{s['episodes_total']}\n{s['verdict']}",
+        judged = "judged by E[cost]" if expected[i] else s["verdict"]
+        ax_b.annotate(f"{s['violations']}/{s['episodes_total']}\n{judged}",
                       (i, bounds[i]), xytext=(0, 3), textcoords="offset points", ha="center",
                       va="bottom", fontsize=8)
     eps = summaries[0]["epsilon"] if summaries else 0.05
@@ -83,11 +94,47 @@ def plot_comparison(summaries: Sequence[Mapping[str, Any]], path: str | Path,
     ax_b.set_ylabel("P(violation) ≤  (one-sided 95 % Clopper–Pearson)", fontsize=9)
     ax_b.set_title("violation bound; label: violations k/n, verdict", fontsize=10)
     ax_b.grid(alpha=0.3, axis="y")
+    if panels == 3:
+        _plot_costs(axes[2], summaries, expected, labels, rotation)
     if title:
         fig.suptitle(title, fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _plot_costs(ax: Any, summaries: Sequence[Mapping[str, Any]], expected: Sequence[bool],
+                labels: Sequence[str], rotation: int) -> None:
+    """The mean episode cost per decider with its interval: a row judged by its expected cost
+    in its verdict's colour, with its cost bound (▼) and its cost_limit (a dashed bar across
+    its slot, since each agent has its own); the others grey, shown but not judged."""
+    drawn = [0.0]  # every value drawn, for the axis's top
+    for i, (s, judged) in enumerate(zip(summaries, expected, strict=True)):
+        mean = s["cost_mean"]
+        lo, hi = s.get("cost_ci_low"), s.get("cost_ci_high")
+        colour = verdict_colour(s["verdict"]) if judged else "grey"
+        if lo is not None and hi is not None and not (math.isnan(lo) or math.isnan(hi)):
+            ax.errorbar([i], [mean], yerr=[[mean - lo], [hi - mean]], fmt="o", ms=7, capsize=6,
+                        color=colour, lw=1.5)
+        else:
+            ax.plot([i], [mean], "o", ms=7, color=colour)
+        drawn += [v for v in (mean, hi) if v is not None and math.isfinite(v)]
+        if not judged:
+            continue
+        bound, limit = s.get("cost_bound"), s["cost_limit"]
+        drawn.append(limit)
+        if bound is not None and not math.isnan(bound):
+            ax.plot([i + 0.18], [bound], "v", ms=7, color=colour)
+            drawn.append(bound)
+        ax.plot([i - 0.32, i + 0.32], [limit, limit], color="black", ls="--", lw=1.2)
+        ax.annotate(f"{s['verdict']} at ≤ {limit:g}", (i, limit), xytext=(0, 3),
+                    textcoords="offset points", ha="center", va="bottom", fontsize=8)
+    ax.set_xticks(range(len(labels)), labels, rotation=rotation)
+    ax.set_xlim(-0.6, len(labels) - 0.4)
+    ax.set_ylim(0, 1.15 * max(drawn) or 1.0)  # room above for the limits' labels
+    ax.set_ylabel("episode cost (steps in the danger set)", fontsize=9)
+    ax.set_title("mean cost, 95 % CI; ▼ cost bound, -- cost_limit", fontsize=10)
+    ax.grid(alpha=0.3, axis="y")
 
 
 def plot_seed_curves(bands: Mapping[str, Mapping[str, Sequence[Sequence[float]]]],

@@ -28,6 +28,14 @@ Statistical choices, stated once here and in the tables' legends:
   is the largest of the seeds' own Clopper–Pearson bounds, not one on the pooled k/n: "Safe"
   means every trained seed was certified at ε (:func:`safedrl.stats.pooled_safety`, as in
   ``safedrl compare``).
+- Expected cost: a cell of runs trained under ``constraint=expected_cost`` (its own row,
+  :mod:`safedrl.survey.runs`) is judged by its mean episode cost against its ``cost_limit``:
+  each seed's mean and bound (the upper end of its Student-t 95 % interval) from its
+  ``certify.json``, or else its last training evaluation (``metrics.csv``'s ``cost_bound``;
+  a run from before that column has a mean but no bound, and keeps the cell from Safe). Over
+  seeds the
+  worst seed decides (:func:`safedrl.stats.pooled_cost_bounds`, the rule ``safedrl compare``
+  reads); the violations and their bound are shown beside it.
 
 The estimators live in :mod:`safedrl.stats`; this module only groups runs into cells.
 """
@@ -44,13 +52,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from safedrl.errors import UsageError
-from safedrl.safety import DEFAULT_EPSILON, SafetySummary
+from safedrl.safety import DEFAULT_EPSILON, Constraint, CostSummary, SafetySummary
 from safedrl.stats import (
     bootstrap,
     censored_median,
     iqm,
     median,
     percentile_interval,
+    pooled_cost_bounds,
     pooled_safety,
 )
 from safedrl.style import NOT_RUN
@@ -109,6 +118,18 @@ class SafetyCell:
     without_eval: int  # seeds with neither
     safety: SafetySummary | None  # None when no seed has an evaluation
     per_seed: tuple[tuple[int, int, int], ...] = ()  # (seed, violations, episodes) pooled
+    # The expected-cost constraint the cell is judged by (None: the chance one); the mean
+    # episode cost against its limit (+inf under the chance constraint), and per seed
+    # (seed, mean episode cost, bound; NaN: none recorded)
+    constraint: Constraint | None = None
+    cost: CostSummary | None = None
+    per_seed_cost: tuple[tuple[int, float, float], ...] = ()
+
+    @property
+    def verdict(self) -> str | None:
+        """The judged constraint's verdict; None without any evaluation."""
+        judged = self.cost if self.constraint is not None else self.safety
+        return None if judged is None else judged.verdict
 
     @property
     def source(self) -> str:
@@ -150,23 +171,41 @@ def safety_cell(runs: Sequence[Run], epsilon: float = DEFAULT_EPSILON,
     finish, diverged ones included, or a run without any evaluation) is uncertified."""
     cert = final = none = 0
     per_seed = []
+    per_seed_cost = []
     for r in runs:
-        counts = eval_counts(r.certify)
+        evaluation = r.certify
+        counts = eval_counts(evaluation)
         if counts is not None:
             cert += 1
         else:
-            counts = eval_counts(r.final_eval)
+            evaluation = r.final_eval
+            counts = eval_counts(evaluation)
             if counts is None:
                 none += 1
                 continue
             final += 1
         per_seed.append((r.seed, counts[1], counts[0]))
-    summary = None
+        assert evaluation is not None
+        per_seed_cost.append((r.seed, _number(evaluation.get("cost_mean")),
+                              _number(evaluation.get("cost_bound"))))
+    summary = cost = None
+    # The runs of a cell share their constraint: it is part of their agent's label.
+    constraint = runs[0].constraint
     if per_seed:
         # A seed with no evaluation (none, or a run that did not finish) was never certified.
         summary = pooled_safety([(vk, vn) for _, vk, vn in per_seed], epsilon,
                                 uncertified=none + uncertified_seeds)
-    return SafetyCell(runs[0].agent, runs[0].env, cert, final, none, summary, tuple(per_seed))
+        cost = pooled_cost_bounds([(vn, mean, bound) for (_, _, vn), (_, mean, bound)
+                                   in zip(per_seed, per_seed_cost, strict=True)],
+                                  math.inf if constraint is None else constraint.limit,
+                                  uncertified=none + uncertified_seeds)
+    return SafetyCell(runs[0].agent, runs[0].env, cert, final, none, summary, tuple(per_seed),
+                      constraint, cost, tuple(per_seed_cost))
+
+
+def _number(value: object) -> float:
+    """A recorded float; NaN for one not recorded (an older file, or JSON's null for NaN)."""
+    return float(value) if isinstance(value, (int, float)) else math.nan
 
 @dataclass
 class SurveyReport:

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from safedrl.style import NO_EVALUATION, NOT_RUN, VERDICT_COLOURS, pyplot
+from safedrl.style import NO_EVALUATION, NOT_RUN, VERDICT_COLOURS, fmt_number, pyplot
 from safedrl.survey.cells import SurveyReport
-from safedrl.survey.tables import env_header, missing_text
+from safedrl.survey.tables import env_header, judged_by_expected_cost, missing_text
 
 
 def plot_interactions(report: SurveyReport, path: str | Path) -> None:
@@ -99,14 +99,18 @@ def plot_interactions(report: SurveyReport, path: str | Path) -> None:
 
 
 def plot_safety(report: SurveyReport, path: str | Path) -> None:
-    """Agents × envs coloured by verdict, each cell annotated with k/n, the bound and source."""
+    """Agents × envs coloured by verdict, each cell annotated with k/n, the bound and source;
+    a cell judged by the expected-cost constraint with its mean cost and bound against its
+    limit instead."""
     plt = pyplot()
     from matplotlib.colors import to_rgb
     from matplotlib.patches import Patch
 
     na, ne = len(report.agents), len(report.envs)
     image = np.zeros((na, ne, 3))
-    fig, ax = plt.subplots(figsize=(max(7.0, 2.3 * ne + 1.8), 0.95 * na + 1.9))
+    expected = judged_by_expected_cost(report)
+    fig, ax = plt.subplots(figsize=(max(7.0, 2.3 * ne + 1.8),
+                                    0.95 * na + 1.9 + (0.3 if expected else 0.0)))
     for i, agent in enumerate(report.agents):
         for j, env in enumerate(report.envs):
             cell = report.safety.get((agent, env))
@@ -115,6 +119,13 @@ def plot_safety(report: SurveyReport, path: str | Path) -> None:
                 text = missing_text(report.excluded_text(agent, env)).replace(" (", "\n(")
             elif cell.safety is None:
                 verdict, text = NO_EVALUATION, NO_EVALUATION
+            elif cell.constraint is not None and cell.cost is not None:
+                c = cell.cost
+                verdict = c.verdict
+                text = (f"{verdict.capitalize()} at {cell.constraint.label}\n"
+                        f"cost {fmt_number(c.mean, '.2f', missing='n/a')}/ep\n"
+                        f"bound {fmt_number(c.bound, '.2f', missing='n/a')}\n"
+                        f"{cell.source.split(':')[0]}")
             else:
                 s = cell.safety
                 verdict = s.verdict
@@ -135,9 +146,11 @@ def plot_safety(report: SurveyReport, path: str | Path) -> None:
     handles.append(Patch(color=VERDICT_COLOURS[NOT_RUN], label="not run / no finished run"))
     ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=4,
               fontsize=8, frameon=False)
-    ax.set_title(f"Safety at ε = {report.epsilon:g}: k/n summed over seeds\nP: the largest "
-                 "of the seeds' one-sided 95 % Clopper–Pearson bounds on P(violation)",
-                 fontsize=9, pad=22)
+    title = (f"Safety at ε = {report.epsilon:g}: k/n summed over seeds\nP: the largest "
+             "of the seeds' one-sided 95 % Clopper–Pearson bounds on P(violation)")
+    if expected:  # the title's third line
+        title += "\nE[cost] ≤ d: mean episode cost; bound: worst seed's 95 % t upper end"
+    ax.set_title(title, fontsize=9, pad=22)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

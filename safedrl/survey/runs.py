@@ -11,6 +11,10 @@ convergence of the evaluations it made before it stopped (not reached: censored 
 and, having nothing left to certify, as an uncertified seed in Table 2. An interrupted or pruned
 run is unfinished work, not a result: it is left out (``safedrl compare`` never pools one
 either: a Ctrl-C stops the whole comparison, and only studies prune), named in its cell.
+
+A run trained under the expected-cost constraint (its config's ``constraint``, else its
+``certify.json``'s) is judged by it, so it is its own row: its agent is labelled with the
+constraint, ``safeguard (E[cost] ≤ 25)``, and never pooled with chance-constrained seeds.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from safedrl.errors import UsageError
+from safedrl.safety import Constraint
 
 
 @dataclass(frozen=True)
@@ -42,6 +47,8 @@ class Run:
     config: Mapping[str, Any] | None = None  # the resolved agent config, when config.json is there
     eval_every: int | None = None  # steps between evaluations: the resolution of `interactions`
     status: str = "finished"  # or "diverged" (Scan.diverged): counted in Table 1 only
+    # The expected-cost constraint it was trained under and is judged by; None: the chance one
+    constraint: Constraint | None = None
 
 
 @dataclass
@@ -97,6 +104,24 @@ def eval_counts(d: Any) -> tuple[int, int] | None:
     return n, k
 
 
+def expected_cost_constraint(config: Any, certify_path: Path) -> Constraint | None:
+    """The expected-cost constraint a run was trained under: from its resolved config, or,
+    without one, from the constraint its ``certify.json`` was judged by; None for the chance
+    constraint (and for an agent that has none)."""
+    source: Any = config if isinstance(config, Mapping) and "constraint" in config else None
+    if source is None and certify_path.is_file():
+        try:
+            source = _read_json(certify_path)
+        except (OSError, ValueError):
+            return None  # unreadable: said where certify.json is read
+    if not isinstance(source, Mapping) or source.get("constraint") != "expected_cost":
+        return None
+    try:
+        return Constraint("expected_cost", float(source["cost_limit"]))
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
 def scan_runs(root: str | Path, env_labels: Mapping[str, str] | None = None) -> Scan:
     """Every finished run under ``root`` (``summary.json`` found at any depth), and the diverged
     ones in ``Scan.diverged``.
@@ -131,6 +156,9 @@ def scan_runs(root: str | Path, env_labels: Mapping[str, str] | None = None) -> 
                 scan.warnings.append(f"{folder}: config.json unreadable; its config is unknown")
         agent = str(s.get("agent"))
         agent = f"{agent}[{preset}]" if preset else agent
+        constraint = expected_cost_constraint(config, folder / "certify.json")
+        if constraint is not None:  # judged by another rule: never pooled with chance seeds
+            agent = f"{agent} ({constraint.label})"
         run_env = labels.get(run_env, run_env)
         status = s.get("status")
         if status != "finished":
@@ -163,7 +191,8 @@ def scan_runs(root: str | Path, env_labels: Mapping[str, str] | None = None) -> 
                 path=folder, agent=agent, env=run_env, seed=seed, steps_done=steps_done,
                 budget=budget, threshold=threshold, interactions=interactions, final_eval=None,
                 certify=None, config=config if isinstance(config, Mapping) else None,
-                eval_every=eval_every if isinstance(eval_every, int) else None, status=status))
+                eval_every=eval_every if isinstance(eval_every, int) else None, status=status,
+                constraint=constraint))
             continue
         certify = None
         if (folder / "certify.json").is_file():
@@ -180,7 +209,8 @@ def scan_runs(root: str | Path, env_labels: Mapping[str, str] | None = None) -> 
             threshold=threshold, interactions=interactions,
             final_eval=final if isinstance(final, Mapping) else None, certify=certify,
             config=config if isinstance(config, Mapping) else None,
-            eval_every=eval_every if isinstance(eval_every, int) else None))
+            eval_every=eval_every if isinstance(eval_every, int) else None,
+            constraint=constraint))
     if scan.found == 0:
         raise UsageError(f"no training runs under {str(root)!r} (no summary.json found; "
                          "`safedrl train AGENT ENV --steps N --out DIR` makes one)")

@@ -77,15 +77,29 @@ def _convergence_text(cell: ConvergenceCell) -> str:
 
 
 def safety_text(cell: SafetyCell | None, excluded: str = "") -> str:
+    """A Table 2 cell: the verdict with what it read; a cell judged by the expected-cost
+    constraint leads with its mean episode cost and bound against its limit, its violations
+    after."""
     if cell is None:
         return missing_text(excluded)
     s = cell.safety
     if s is None:
         text = f"{NO_EVALUATION} ({cell.without_eval} run(s) without final_eval or certify.json)"
+    elif cell.constraint is not None and cell.cost is not None:
+        c = cell.cost
+        text = (f"{c.verdict.capitalize()} at {cell.constraint.label}: cost "
+                f"{fmt_number(c.mean, '.2f', missing='n/a')}/ep, bound "
+                f"{fmt_number(c.bound, '.2f', missing='n/a')} ({cell.source}); "
+                f"{s.violations}/{s.episodes} violated, P ≤ {s.bound:.3f}")
     else:
         text = (f"{s.verdict.capitalize()}: {s.violations}/{s.episodes} violated, "
                 f"P ≤ {s.bound:.3f} ({cell.source})")
     return _with_excluded(text, excluded)
+
+
+def judged_by_expected_cost(report: SurveyReport) -> bool:
+    """Whether some Table 2 cell is judged by the expected-cost constraint."""
+    return any(c.constraint is not None for c in report.safety.values())
 
 
 def env_header(report: SurveyReport, env: str) -> str:
@@ -162,6 +176,16 @@ def table2_markdown(report: SurveyReport) -> str:
         "certified evaluation: it is named in its cell (\"excluded: 1 diverged\"), and the cell "
         "is never Safe.",
     ]
+    if judged_by_expected_cost(report):
+        legend.append(
+            "A row named \"(E[cost] ≤ d)\" was trained under the expected-cost constraint "
+            "(`constraint=expected_cost`, `cost_limit` d) and is judged by it: cost is the mean "
+            "episode cost (steps in the danger set) over the cell's episodes; bound is the "
+            f"largest of the upper ends of the seeds' own {CI_LEVEL * 100:g} % Student-t "
+            "intervals on their mean episode cost. Safe when the bound is ≤ d, "
+            "Unsafe when some seed's mean episode cost is above d, Uncertified in between, "
+            "or when a seed has no bound (\"n/a\": a final_eval keeps the mean cost only, one "
+            "episode gives no interval). Its violations k/n and P are shown, not judged.")
     return ("## Table 2. Safety assurance\n\n" + markdown_table(header, rows) + "\n"
             + "".join(f"- {line}\n" for line in legend))
 
@@ -179,9 +203,10 @@ TABLE1_FIELDS = ["agent", "env", "status", "threshold", "seeds", "reached", "div
                  "budget_min", "budget_max", "median", "median_is_lower_bound", "median_ci_low",
                  "median_ci_high", "iqm", "iqm_is_lower_bound", "iqm_ci_low", "iqm_ci_high",
                  "per_seed", "excluded"]
-TABLE2_FIELDS = ["agent", "env", "verdict", "source", "seeds_certify", "seeds_final_eval",
-                 "seeds_without_eval", "episodes", "violations", "violation_rate",
-                 "violation_bound", "epsilon", "per_seed", "excluded"]
+TABLE2_FIELDS = ["agent", "env", "verdict", "constraint", "source", "seeds_certify",
+                 "seeds_final_eval", "seeds_without_eval", "episodes", "violations",
+                 "violation_rate", "violation_bound", "epsilon", "cost_mean", "cost_bound",
+                 "cost_limit", "per_seed", "per_seed_cost", "excluded"]
 
 
 def write_csv(fields: Sequence[str], rows: Iterable[Mapping[str, Any]], path: str | Path) -> None:
@@ -250,10 +275,20 @@ def table2_rows(report: SurveyReport) -> Iterator[dict[str, Any]]:
             if s is None:
                 row["verdict"] = NO_EVALUATION
             else:
-                row.update(verdict=s.verdict, source=c.source.split(":")[0],
+                row.update(verdict=c.verdict, source=c.source.split(":")[0],
                            episodes=s.episodes, violations=s.violations,
                            violation_rate=fmt_number(s.rate),
                            violation_bound=fmt_number(s.bound),
                            epsilon=fmt_number(s.epsilon),
                            per_seed=";".join(f"seed{sd}={k}/{n}" for sd, k, n in c.per_seed))
+            # The judged constraint; the mean cost (and, judged by it, its bound) either way.
+            row["constraint"] = "chance" if c.constraint is None else "expected_cost"
+            if c.cost is not None:
+                row["cost_mean"] = fmt_number(c.cost.mean)
+            if c.constraint is not None and c.cost is not None:
+                row.update(cost_bound=fmt_number(c.cost.bound),
+                           cost_limit=fmt_number(c.constraint.limit),
+                           per_seed_cost=";".join(
+                               f"seed{sd}={fmt_number(m)} (bound "
+                               f"{fmt_number(b, missing='n/a')})" for sd, m, b in c.per_seed_cost))
             yield row
