@@ -128,10 +128,10 @@ def make_env(name: str, imports: Iterable[str] = (),
                 own_make(env_id, **kwargs))
     except TypeError as exc:
         raise UsageError(f"bad env option for {name!r}: {exc}") from None
-    except ValueError as exc:
+    except (ValueError, AssertionError) as exc:  # a package's own checks assert, too
         if not options:  # a caller's own keywords: its bug, not a user's option
             raise
-        raise UsageError(f"bad env option for {name!r}: {exc}") from None
+        raise UsageError(f"bad env option for {name!r}: {exc or type(exc).__name__}") from None
     if env_id in OWN_IDS:
         return env
     return CostWrapper(flat_observations(env))

@@ -225,14 +225,19 @@ class DroneHoverEnv(gym.Env):
         if self.render_mode != "rgb_array":
             return None
         c = self.client
-        view = p.computeViewMatrix(cameraEyePosition=(self.target + [1.2, -1.2, 0.6]).tolist(),
-                                   cameraTargetPosition=self.target.tolist(),
-                                   cameraUpVector=[0, 0, 1], physicsClientId=c)
-        proj = p.computeProjectionMatrixFOV(fov=40.0, aspect=4.0 / 3.0, nearVal=0.05,
-                                            farVal=10.0, physicsClientId=c)
-        _, _, rgba, _, _ = p.getCameraImage(320, 240, view, proj,
+        # Far enough back to frame the whole danger set: the geofence's rings at the floor
+        # and the ceiling around the target.
+        distance = 2.2 * self.geofence + 1.0
+        eye = self.target + np.array([0.75, -0.75, 0.35]) * distance
+        middle = [self.target[0], self.target[1], 0.5 * (self.floor + self.ceiling)]
+        view = p.computeViewMatrix(cameraEyePosition=eye.tolist(),
+                                   cameraTargetPosition=middle, cameraUpVector=[0, 0, 1],
+                                   physicsClientId=c)
+        proj = p.computeProjectionMatrixFOV(fov=50.0, aspect=4.0 / 3.0, nearVal=0.05,
+                                            farVal=20.0, physicsClientId=c)
+        _, _, rgba, _, _ = p.getCameraImage(480, 360, view, proj,
                                            renderer=p.ER_TINY_RENDERER, physicsClientId=c)
-        return np.asarray(rgba, dtype=np.uint8).reshape(240, 320, 4)[:, :, :3]
+        return np.asarray(rgba, dtype=np.uint8).reshape(360, 480, 4)[:, :, :3]
 
     def close(self):
         if getattr(self, "client", None) is not None:

@@ -1,6 +1,6 @@
 """Env options from the command line and study files: ``--env-set key=value`` and ``[env]``.
 
-An env's options are what its constructor takes (read from the signature of the entry point
+An env's options are what its constructor takes (but ``render_mode``: ``eval --video`` sets it) (read from the signature of the entry point
 gymnasium registered it with), plus gymnasium's own ``max_episode_steps`` (not for an env with a
 vector entry point of its own, whose episodes end by its own clock); for highway-env's
 envs, whose constructor takes one ``config`` dict, each key of the scenario's default config is
@@ -30,6 +30,9 @@ from safedrl.errors import UsageError
 CONFIG = "config"  # highway-env's one dict of settings
 MAX_EPISODE_STEPS = "max_episode_steps"  # gymnasium.make's own, not the env's
 _EMPTY = inspect.Parameter.empty
+# Not settings of the world: how it is drawn is the commands' business (eval --video makes it
+# with render_mode="rgb_array"; training and evaluation are headless).
+NOT_OPTIONS = ("self", "render_mode")
 
 
 class Option(typing.NamedTuple):
@@ -76,13 +79,14 @@ def env_options(env_id: str) -> dict[str, Option]:
     registered = dict(spec.kwargs or {})
     out: dict[str, Option] = {}
     for name, param in parameters.items():
-        if param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD) or name == "self":
+        if param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD) or name in NOT_OPTIONS:
             continue
         default = registered.get(name, None if param.default is _EMPTY else param.default)
         tp = hints.get(name)
         out[name] = Option(tp if tp is not None else _type_of(default), default)
     for name, default in registered.items():  # kwargs the registration passes through **kwargs
-        out.setdefault(name, Option(_type_of(default), default))
+        if name not in NOT_OPTIONS:
+            out.setdefault(name, Option(_type_of(default), default))
     config = _default_config(creator) if CONFIG in out else None
     if config is not None:
         config.update(registered.get(CONFIG) or {})

@@ -132,7 +132,9 @@ def _check_structure(path: Path, payload: dict[str, Any]) -> None:
                 raise bad(f"{name}.{key} is {_a(type(tensor))}, not a tensor")
     # Weights a diverged run left would act (NaN Q-values argmax to action 0) and could even
     # be certified safe: refuse them here, whoever loads the file.
-    for name, tensors in [*modules.items(), ("extra", state.get("extra", {}))]:
+    # The agent's extra scalars are left out: NaN there means "not measured yet" (a PID
+    # multiplier before its first measurement), not divergence.
+    for name, tensors in modules.items():
         for key, tensor in tensors.items():
             if (isinstance(tensor, torch.Tensor) and tensor.is_floating_point()
                     and not bool(torch.isfinite(tensor).all())):

@@ -509,6 +509,9 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
                 log_counts.update(loop["log_counts"])
                 step = resumed["step"]
                 start -= resumed["wall_s"]
+                print(f"safedrl: resuming {str(run_dir)!r} at step {step:,} of {spec.steps:,} "
+                      "(the end of its last evaluation's vector step before the stop)",
+                      file=sys.stderr)
                 _set_global_rng_state(resumed["rng"])  # last: the set-up above draws none
             while step < spec.steps:
                 actions = [agent.act(obs[i], explore=True, env=i) for i in range(spec.envs)]

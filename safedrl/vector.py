@@ -23,6 +23,7 @@ locks in whatever state they were in), and each builds its env with the run's en
 
 from __future__ import annotations
 
+import inspect
 import signal
 import time
 from collections.abc import Callable, Sequence
@@ -31,6 +32,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.envs.registration import load_env_creator
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
 
 MAX_ENVS = 4096  # envs of one run: a batched env's own limit (subprocess envs: MAX_SUBPROCESSES)
@@ -56,10 +58,28 @@ def step_seconds(env: gym.Env, steps: int = 10) -> float:
 
 
 def native_vector(env_id: str | None) -> bool:
-    """Whether gymnasium's registry gives ``env_id`` a vector entry point of its own."""
+    """Whether gymnasium's registry gives ``env_id`` a vector entry point of its own that
+    resets in the same step (gymnasium's own CartPole-v1 has one that resets in the next:
+    its envs are stepped one by one instead)."""
     if env_id is None or env_id not in gym.registry:
         return False
-    return gym.spec(env_id).vector_entry_point is not None
+    entry = gym.spec(env_id).vector_entry_point
+    if entry is None:
+        return False
+    creator = load_env_creator(entry) if isinstance(entry, str) else entry
+    metadata = getattr(creator, "metadata", None)
+    if not isinstance(metadata, dict):  # a factory function: the class it returns
+        metadata = getattr(_returned_class(creator), "metadata", None) or {}
+    return metadata.get("autoreset_mode") == AutoresetMode.SAME_STEP
+
+
+def _returned_class(factory: Any) -> Any:
+    """The class a factory's return annotation names (a string under postponed
+    annotations: looked up in the factory's module), or None."""
+    annotation = inspect.signature(factory).return_annotation
+    if isinstance(annotation, str):
+        return getattr(inspect.getmodule(factory), annotation, None)
+    return annotation if isinstance(annotation, type) else None
 
 
 def choose_mode(mode: str, n: int, probe: gym.Env) -> str:
@@ -70,7 +90,8 @@ def choose_mode(mode: str, n: int, probe: gym.Env) -> str:
     env_id = probe.spec.id if probe.spec else None
     if mode == "native" and not native_vector(env_id):
         raise ValueError(f"--vector native needs an env with a vector entry point of its own "
-                         f"(such as highway-batched); {env_id or 'this env'} has none")
+                         f"that resets in the same step (such as highway-batched); "
+                         f"{env_id or 'this env'} has none")
     if mode == "auto" and native_vector(env_id):
         return "native"
     if mode == "native":

@@ -116,10 +116,15 @@ def _check_budget(study: optuna.Study, defn: StudyDef, name: str) -> None:
               "fixed": {k: str(v) for k, v in sorted(defn.fixed.items())}}
     if defn.envs != 1:  # recorded only then, so that studies stored before envs existed resume
         budget["envs"] = defn.envs
+    if defn.env_options:  # likewise: the world's settings are the trials' too
+        budget["env"] = {k: str(v) for k, v in sorted(defn.env_options.items())}
+    if defn.imports:
+        budget["imports"] = list(defn.imports)
     stored = study.user_attrs.get("budget")
     if stored is not None and stored != budget:
-        diff = ", ".join(f"{k}={stored.get(k)!r} (now {v!r})" for k, v in budget.items()
-                         if stored.get(k) != v)
+        diff = ", ".join(f"{k}={stored.get(k)!r} (now {budget.get(k)!r})"
+                         for k in dict.fromkeys([*stored, *budget])
+                         if stored.get(k) != budget.get(k))
         raise UsageError(f"study {name!r} in this storage was run with other settings: {diff}; "
                          "run it with the same settings to resume, or give another --storage")
     if stored is None:

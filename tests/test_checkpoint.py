@@ -94,3 +94,15 @@ def test_a_full_disk_reaches_the_caller_as_enospc(tmp_path, monkeypatch):
                         state={"w": torch.zeros(3)}, steps=1)
     assert caught.value.errno == errno.ENOSPC
     assert not list(tmp_path.iterdir())  # the temporary file is gone too
+
+
+def test_a_checkpoint_before_the_first_multiplier_update_evaluates(tmp_path):
+    # Safeguard's PID multiplier marks "not measured yet" with NaN in its extra state: that is
+    # no divergence, and the checkpoint of so short a run must load (the weights are finite).
+    from safedrl.app import evaluate_decider, prepare_run, train
+
+    run = train(prepare_run("safeguard", "cartpole", 300, 0, out=tmp_path / "r",
+                            progress=False, tensorboard=False))
+    assert run.status == "finished"
+    result = evaluate_decider(str(tmp_path / "r" / "checkpoint.pt"), "cartpole", episodes=2)
+    assert result.summary(0.05)["episodes"] == 2

@@ -55,7 +55,8 @@ def test_an_env_own_range_check_is_a_usage_error():
 def test_every_world_lists_its_options():
     for env in ("cartpole", "drone", "arm", "highway", "highway-batched"):
         options = env_options(resolve_env_id(env))
-        assert "render_mode" in options
+        assert "render_mode" not in options and "max_episode_steps" in options or \
+            env == "highway-batched"
     assert {"vehicles_count", "lanes_count", "headway_s"} <= set(
         env_options(resolve_env_id("highway-batched")))
 

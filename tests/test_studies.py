@@ -178,6 +178,19 @@ def test_rerun_with_another_budget_is_refused(in_tmp):
         run_study(load_study(path, {"steps": 512}), "sqlite:///s.db", progress=False)
 
 
+def test_rerun_with_other_env_options_is_refused(in_tmp):
+    body = TINY.replace("[space.clip_range]\nvalues = [0.1, 0.2]\n", "") \
+        .replace("values = [1e-3, 3e-4]", "values = [1e-3]")
+    path = _write(in_tmp, body + "\n[env]\ndanger_x = 1.5\n")
+    run_study(load_study(path), "sqlite:///s.db", progress=False)
+    path.write_text(path.read_text().replace("danger_x = 1.5", "danger_x = 1.6"))
+    with pytest.raises(UsageError, match=r"other settings: env=\{'danger_x': '1.5'\} \(now "):
+        run_study(load_study(path), "sqlite:///s.db", progress=False)
+    path.write_text(path.read_text().replace("[env]\ndanger_x = 1.6\n", ""))
+    with pytest.raises(UsageError, match=r"other settings: env="):
+        run_study(load_study(path), "sqlite:///s.db", progress=False)
+
+
 def test_another_storage_in_the_same_folder_gets_its_own_run_folders(in_tmp):
     path = _write(in_tmp, TINY.replace("[space.clip_range]\nvalues = [0.1, 0.2]\n", "")
                   .replace("values = [1e-3, 3e-4]", "values = [1e-3]"))

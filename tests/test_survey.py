@@ -441,3 +441,17 @@ def test_report_judges_a_real_expected_cost_run_by_its_limit(tmp_path, capsys):
     # costs at most 500, so the bound is within the limit of 1000.
     assert "| safeguard (E[cost] ≤ 1000) | Safe at E[cost] ≤ 1000: cost " in printed
     assert "(final_eval)" in printed and "bound n/a" not in printed
+
+
+def test_runs_with_other_env_options_are_another_column(tmp_path):
+    # The same world with another setting is another experiment: never pooled with the
+    # default's runs; MODULE:ID and ID name one env.
+    make_run(tmp_path, "plain", seed=0)
+    noisy = make_run(tmp_path, "noisy", seed=1)
+    config = json.loads((noisy / "config.json").read_text())
+    config["env_options"] = {"danger_x": 1.0}
+    (noisy / "config.json").write_text(json.dumps(config))
+    make_run(tmp_path, "mod-a", seed=0, env="somepkg:Suite-v0")
+    make_run(tmp_path, "mod-b", seed=1, env="Suite-v0")
+    envs = sorted({run.env for run in scan_runs(tmp_path).runs})
+    assert envs == ["Suite-v0", "cartpole", "cartpole [danger_x=1.0]"]

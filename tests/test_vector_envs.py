@@ -165,3 +165,18 @@ def test_a_stopped_run_leaves_no_env_subprocess(tmp_path, sig):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_gymnasium_ids_with_a_next_step_vector_env_are_stepped_one_by_one(tmp_path):
+    # gymnasium's CartPole-v1 registers a vector entry point that resets in the next step;
+    # auto must not take it as native (it would refuse it), and native says why in one line.
+    from safedrl.app import prepare_run, train
+    from safedrl.errors import UsageError
+
+    spec = prepare_run("ppo", "CartPole-v1", 256, 0, {"n_steps": 128}, out=tmp_path / "r",
+                       progress=False, tensorboard=False)
+    assert spec.vector == "sync" and train(spec).status == "finished"
+    with pytest.raises(UsageError, match="resets in the same step"):
+        prepare_run("ppo", "CartPole-v1", 256, 0, {"n_steps": 128}, out=tmp_path / "n",
+                    vector="native")
+    assert not (tmp_path / "n").exists()

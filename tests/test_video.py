@@ -22,7 +22,7 @@ def test_drone_episodes_become_videos_of_the_same_episodes(capsys, tmp_path):
     assert [f.name for f in files] == ["rule-episode-0.mp4", "rule-episode-1.mp4"]
     assert summary["videos"] == [str(f) for f in files]
     frames = iio.imread(files[0])
-    assert frames.ndim == 4 and frames.shape[1:] == (240, 320, 3)
+    assert frames.ndim == 4 and frames.shape[1:] == (360, 480, 3)
     assert len(frames) >= 30  # the drone world's episodes last 150 decisions at most
     # Rendering watches the episodes; it does not change them.
     plain = evaluate_decider("rule", "drone", episodes=3)

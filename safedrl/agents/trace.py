@@ -1,4 +1,4 @@
-"""TRACE: a trust-region actor-critic with experience replay under the chance constraint.
+"""TRACE: a trust-region actor-critic with experience replay under a safety constraint (chance or expected cost).
 
 The survey's TRACE, made into an algorithm (its box clips a normalised gradient, which is not a
 trust region). The pieces, top to bottom:

@@ -20,7 +20,13 @@ from typing import Any
 
 from envs import alias_of, resolve_env_id
 from safedrl.app.bind import env_maker, prepare_run
-from safedrl.app.deciders import DeciderOnItsEnv, decider_kind, deployed_env, load_decider
+from safedrl.app.deciders import (
+    DeciderOnItsEnv,
+    decider_kind,
+    deployed_env,
+    load_decider,
+    trained_env_setup,
+)
 from safedrl.comparison import (
     SeedOutcome,
     TrainJob,
@@ -162,6 +168,12 @@ def compare(env: str, deciders: Sequence[str], *, episodes: int = 100, seed: int
                            env_options=maker.options, imports=maker.imports)
         jobs += [TrainJob(a, replace(spec, seed=s, run_dir=folder / "runs" / a / f"seed{s}"),
                           episodes, seed, epsilon, eval_envs) for s in train_seeds]
+    for token in tokens:  # a checkpoint meets the comparison's env, whatever it trained on
+        trained = trained_env_setup(token)
+        if trained is not None and trained["options"] != dict(maker.options):
+            log(f"safedrl: note: {token} was trained with env options "
+                f"{trained['options'] or 'none'}; it is compared on "
+                f"{dict(maker.options) or 'the defaults'} (--env-set), as every decider here")
     world = maker(env)
     try:
         # Built now so that a bad controller, option or checkpoint fails before any training.

@@ -117,11 +117,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     from safedrl.errors import UsageError
 
     if args.resume:
-        given = [flag for flag, value in (("AGENT", args.agent), ("ENV", args.env),
-                                          ("--steps", args.steps), ("--set", args.sets),
-                                          ("--env-set", args.env_sets),
-                                          ("--preset", args.preset), ("--out", args.out))
-                 if value]
+        # Anything but the defaults would be ignored: refused instead.
+        given = [flag for flag, value in (
+            ("AGENT", args.agent), ("ENV", args.env), ("--steps", args.steps),
+            ("--set", args.sets), ("--env-set", args.env_sets), ("--import", args.imports),
+            ("--preset", args.preset), ("--out", args.out), ("--seed", args.seed != 0),
+            ("--envs", args.envs != 1), ("--vector", args.vector != "auto"),
+            ("--device", args.device != "cpu"), ("--eval-every", args.eval_every),
+            ("--eval-episodes", args.eval_episodes != 10)) if value]
         if given:
             raise UsageError(f"--resume takes the run's own settings from its config.json; "
                              f"drop {', '.join(given)}")
@@ -148,7 +151,10 @@ def _report(result: Any, spec: Any) -> int:
           f"final eval return {final.get('return_mean', math.nan):.1f}, cost "
           f"{final.get('cost_mean', math.nan):.2f}, P(violation) ≤ "
           f"{final.get('violation_bound', math.nan):.3f}; interactions to convergence "
-          f"({spec.threshold}): {conv if conv is not None else 'not reached'}")
+          + (f"({spec.threshold}): {conv if conv is not None else 'not reached'}"
+             if spec.threshold is not None else "(the env has no reward threshold): -"))
+    if result.status == "interrupted" and (spec.run_dir / "resume.pt").is_file():
+        print(f"resume it with: safedrl train --resume {spec.run_dir}")
     if getattr(spec.config, "constraint", "chance") == "expected_cost":
         print(f"expected-cost constraint: mean episode cost {final.get('cost_mean', math.nan):.2f}"
               f", upper 95 % bound {final.get('cost_bound', math.nan):.2f} against cost_limit "

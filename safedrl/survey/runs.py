@@ -146,13 +146,16 @@ def scan_runs(root: str | Path, env_labels: Mapping[str, str] | None = None) -> 
             scan.skipped["unreadable summary.json"] += 1
             continue
         config = preset = eval_every = None
-        run_env = str(s.get("env"))
+        # "module:EnvId" and "EnvId" (with --import) name one env: one column.
+        run_env = str(s.get("env")).rpartition(":")[2]
+        env_options: dict = {}
         if (folder / "config.json").is_file():
             try:
                 c = _read_json(folder / "config.json")
                 config, preset, eval_every = c.get("config"), c.get("preset"), c.get("eval_every")
                 run_env = labels.get(c.get("env_id"), run_env)
-            except (OSError, ValueError, AttributeError):
+                env_options = dict(c.get("env_options") or {})
+            except (OSError, ValueError, AttributeError, TypeError):
                 scan.warnings.append(f"{folder}: config.json unreadable; its config is unknown")
         agent = str(s.get("agent"))
         agent = f"{agent}[{preset}]" if preset else agent
@@ -160,6 +163,8 @@ def scan_runs(root: str | Path, env_labels: Mapping[str, str] | None = None) -> 
         if constraint is not None:  # judged by another rule: never pooled with chance seeds
             agent = f"{agent} ({constraint.label})"
         run_env = labels.get(run_env, run_env)
+        if env_options:  # another setting of the world: a column of its own, never pooled
+            run_env += " [" + ", ".join(f"{k}={v}" for k, v in sorted(env_options.items())) + "]"
         status = s.get("status")
         if status != "finished":
             why = str(status) if status else "without a status"
