@@ -40,12 +40,16 @@ class World:
     certify_env: str  # highway-env's world of the same scenario
     agents: tuple[str, ...]
     controllers: tuple[str, ...]
+    settings: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (agent, --set values) apart from defaults
 
 
 WORLDS = (
     World("discrete", "highway-batched", "highway", ("ppo", "safeguard", "dqn"), ("rule",)),
+    # TD3's default of one update per env step would be 1M updates (about 5 h here at ~15 ms
+    # each); 8 updates per vector step of 64 envs is 1/8 update per env step, 125k updates.
     World("continuous", "highway-batched-continuous", "highway-continuous",
-          ("td3", "safeguard"), ("rule", "mpc")),
+          ("td3", "safeguard"), ("rule", "mpc"),
+          settings=(("td3", ("train_freq=64", "gradient_steps=8")),)),
 )
 
 
@@ -69,6 +73,8 @@ def train_one(world: World, agent: str, seed: int, steps: int) -> str:
     cmd = [sys.executable, "-m", "safedrl.cli", "train", agent, world.train_env,
            "--steps", str(steps), "--envs", str(ENVS), "--seed", str(seed),
            "--out", str(folder)]
+    for value in dict(world.settings).get(agent, ()):
+        cmd += ["--set", value]
     with open(folder.parent / f"seed{seed}.log", "w") as log:
         code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
     wall = time.perf_counter() - start

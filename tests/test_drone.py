@@ -151,7 +151,7 @@ def test_render_rgb_array_headless():
     env = make_env("drone", render_mode="rgb_array")
     env.reset(seed=0)
     frame = env.render()
-    assert frame.shape == (240, 320, 3) and frame.dtype == np.uint8 and frame.std() > 1.0
+    assert frame.shape == (360, 480, 3) and frame.dtype == np.uint8 and frame.std() > 1.0
     env.close()
 
 

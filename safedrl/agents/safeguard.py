@@ -1,4 +1,4 @@
-"""Safeguard: PPO under the chance constraint P(episode enters the danger set) ≤ ε.
+"""Safeguard: PPO under a safety constraint, P(episode enters the danger set) ≤ ε or E[episode cost] ≤ cost_limit.
 
 The survey's safe on-policy agent, made exact:
 
