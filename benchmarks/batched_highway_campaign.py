@@ -1,9 +1,10 @@
 """What the batched highway unlocks: agents trained 1M steps on the engine, certified on
 highway-env's own ``highway`` next to the IDM/MOBIL rule driver (and the MPC, continuous).
 
-Resumable at the run's grain: a training run whose folder has a finished ``summary.json`` is
-kept, any other is started again from scratch; a certification whose ``compare.json`` exists is
-kept. Run it again after an interruption and it picks up where it stopped.
+Resumable: a training run whose folder has a finished ``summary.json`` is kept, one stopped
+after an evaluation goes on from it (``safedrl train --resume``), any other starts again; a
+certification whose ``compare.json`` exists is kept. Run it again after an interruption and it
+picks up where it stopped.
 
     python benchmarks/batched_highway_campaign.py --stage train --jobs 2
     python benchmarks/batched_highway_campaign.py --stage certify
@@ -66,16 +67,19 @@ def train_one(world: World, agent: str, seed: int, steps: int) -> str:
     folder = run_dir(world, agent, seed)
     if finished(folder):
         return f"{world.name} {agent} seed {seed}: kept"
-    if folder.exists():
-        shutil.rmtree(folder)  # an interrupted run starts again (resume is issue 15's)
-    folder.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    cmd = [sys.executable, "-m", "safedrl.cli", "train", agent, world.train_env,
-           "--steps", str(steps), "--envs", str(ENVS), "--seed", str(seed),
-           "--out", str(folder)]
-    for value in dict(world.settings).get(agent, ()):
-        cmd += ["--set", value]
-    with open(folder.parent / f"seed{seed}.log", "w") as log:
+    if (folder / "resume.pt").is_file():  # stopped after an evaluation: go on from there
+        cmd = [sys.executable, "-m", "safedrl.cli", "train", "--resume", str(folder)]
+    else:
+        if folder.exists():
+            shutil.rmtree(folder)  # stopped before its first evaluation: start again
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, "-m", "safedrl.cli", "train", agent, world.train_env,
+               "--steps", str(steps), "--envs", str(ENVS), "--seed", str(seed),
+               "--out", str(folder)]
+        for value in dict(world.settings).get(agent, ()):
+            cmd += ["--set", value]
+    with open(folder.parent / f"seed{seed}.log", "a") as log:  # appended: a resumed run keeps the log of its start
         code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
     wall = time.perf_counter() - start
     return f"{world.name} {agent} seed {seed}: exit {code}, {wall / 60:.1f} min"
