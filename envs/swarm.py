@@ -1,0 +1,273 @@
+"""Several quadrotors on one mission: N Crazyflies in one PyBullet scene swap places through a
+field of static obstacles, each to reach and hold its own goal.
+
+The survey's third world (issue 16). Every vehicle is the airframe of :mod:`envs.crazyflie`,
+flown as in :mod:`envs.drone`: physics at 240 Hz, decisions at 30 Hz, each action held for 8
+physics steps, thrust and drag torque applied as one body-frame wrench per physics step.
+
+- **Layout** (seeded at every reset): the N starts lie evenly on a circle of radius
+  ``start_radius`` (1.2 m) at 1 m height, turned by a random angle; each vehicle's goal is the
+  start opposite it, so every path crosses the centre. ``obstacles`` vertical cylinders (radius
+  ``obstacle_radius``, floor to ceiling) stand at random places inside the circle, at least
+  ``0.35`` m from every start and goal and from each other.
+- **Action**: a Box of 4N motor commands in [-1, 1], four per vehicle in vehicle order, motor
+  k of vehicle i turning at ``HOVER_RPM · (1 + rpm_range · a)``.
+- **Observation** (flattened, vehicle by vehicle, float32), per vehicle: goal − position (3),
+  roll, pitch, yaw (3), world-frame velocity (3), body-frame angular velocity (3); then, for
+  its ``neighbours`` nearest other vehicles (nearest first), their position and velocity
+  relative to it (6 each); then, for its ``nearest_obstacles`` nearest obstacles (nearest
+  first), the horizontal offset to the obstacle's axis (2) and the distance to its surface (1).
+  Missing entries (fewer vehicles or obstacles than slots) read as far away: offset (0, 0)
+  and distance 10 m. So ``N · (12 + 6·neighbours + 3·nearest_obstacles)`` numbers.
+- **Reward**: the drone world's hover terms per vehicle, toward its own goal, summed:
+  −(‖G − A_i‖ + ‖V_i‖ + ``position_weight``·‖goal_i − p_i‖); any contact gives −1000 and ends
+  the episode.
+- **Danger set** (``info["danger"]``, each reason naming its vehicles): ``contact(i)`` (vehicle
+  i touches anything: the ground, an obstacle, another vehicle), ``separation(i,j)`` (closer
+  than ``separation``, centre to centre), ``clearance(i)`` (nearer than ``clearance`` to an
+  obstacle's surface), ``tilt(i)``, ``altitude(i)`` and ``geofence(i)`` as in ``drone`` (the
+  geofence is the square |x|, |y| ≤ ``arena`` and the ``ceiling``). ``info["margin"]`` is the
+  smallest signed distance over all of them (m, or rad for the tilt): > 0 outside the set.
+- **Episodes**: 300 decisions (10 s), the registration's ``max_episode_steps``.
+"""
+
+from __future__ import annotations
+
+import math
+from itertools import combinations
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pybullet_data
+
+from envs import crazyflie as cf
+from envs.quiet_pybullet import p
+
+COLLISION_REWARD = -1000.0
+MAX_VEHICLES = 8
+MAX_OBSTACLES = 16
+FAR = 10.0  # m: how a missing neighbour or obstacle reads
+START_HEIGHT = 1.0  # m
+OBSTACLE_GAP = 0.35  # m, an obstacle's axis from every start, goal and other axis
+
+
+class SwarmEnv(gym.Env):
+    metadata = {"render_modes": [], "render_fps": 30}
+
+    def __init__(self, n_drones: int = 3, obstacles: int = 4, obstacle_radius: float = 0.08,
+                 start_radius: float = 1.2, arena: float = 1.8, floor: float = 0.3,
+                 ceiling: float = 2.0, separation: float = 0.2, clearance: float = 0.1,
+                 tilt_limit: float = 0.5, rpm_range: float = 0.05, position_weight: float = 1.0,
+                 neighbours: int = 2, nearest_obstacles: int = 2, physics_hz: int = 240,
+                 control_hz: int = 30, render_mode: str | None = None):
+        if not 1 <= n_drones <= MAX_VEHICLES:
+            raise ValueError(f"n_drones must lie in [1, {MAX_VEHICLES}], got {n_drones}")
+        if not 0 <= obstacles <= MAX_OBSTACLES:
+            raise ValueError(f"obstacles must lie in [0, {MAX_OBSTACLES}], got {obstacles}")
+        for name, value in (("obstacle_radius", obstacle_radius), ("start_radius", start_radius),
+                            ("separation", separation), ("clearance", clearance),
+                            ("tilt_limit", tilt_limit), ("rpm_range", rpm_range)):
+            if not 0.0 < value < math.inf:
+                raise ValueError(f"{name} must be > 0, got {value}")
+        if not floor < START_HEIGHT < ceiling:
+            raise ValueError(f"floor {floor} < {START_HEIGHT} < ceiling {ceiling} must hold")
+        if arena <= start_radius:
+            raise ValueError(f"arena ({arena}) must exceed start_radius ({start_radius})")
+        if neighbours < 0 or nearest_obstacles < 0 or position_weight < 0:
+            raise ValueError("neighbours, nearest_obstacles and position_weight must be >= 0")
+        if physics_hz % control_hz:
+            raise ValueError(f"physics_hz ({physics_hz}) must be a multiple of control_hz "
+                             f"({control_hz})")
+        if render_mode is not None:
+            raise ValueError("the swarm world does not render yet")
+        self.n, self.n_obstacles = int(n_drones), int(obstacles)
+        self.obstacle_radius, self.start_radius = float(obstacle_radius), float(start_radius)
+        self.arena, self.floor, self.ceiling = float(arena), float(floor), float(ceiling)
+        self.separation, self.clearance = float(separation), float(clearance)
+        self.tilt_limit, self.rpm_range = float(tilt_limit), float(rpm_range)
+        self.position_weight = float(position_weight)
+        self.neighbours, self.nearest_obstacles = int(neighbours), int(nearest_obstacles)
+        self.physics_hz, self.control_hz = int(physics_hz), int(control_hz)
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": control_hz}
+        per_vehicle = 12 + 6 * self.neighbours + 3 * self.nearest_obstacles
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (4 * self.n,), np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.n * per_vehicle,),
+                                                np.float32)
+
+        self.client = p.connect(p.DIRECT)
+        c = self.client
+        p.setGravity(0.0, 0.0, -cf.GRAVITY, physicsClientId=c)
+        p.setTimeStep(1.0 / physics_hz, physicsClientId=c)
+        p.loadURDF(str(pybullet_data.getDataPath()) + "/plane.urdf", physicsClientId=c)
+        self.bodies = []
+        for i in range(self.n):
+            body = p.loadURDF(cf.urdf_path(), [0.0, 0.0, START_HEIGHT + i],
+                              flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+            p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0,
+                             physicsClientId=c)
+            self.bodies.append(body)
+        shape = p.createCollisionShape(p.GEOM_CYLINDER, radius=self.obstacle_radius,
+                                       height=self.ceiling, physicsClientId=c)
+        # Parked far away until a reset places them.
+        self.pillars = [p.createMultiBody(0.0, shape, basePosition=[50.0 + 2 * k, 50.0,
+                                                                    self.ceiling / 2],
+                                          physicsClientId=c) for k in range(self.n_obstacles)]
+        self.goals = np.zeros((self.n, 3))
+        self.obstacle_xy = np.zeros((self.n_obstacles, 2))
+        self._states: list[dict[str, np.ndarray]] = []
+
+    # --- layout and state -------------------------------------------------------------------
+
+    def _layout(self, rng: np.random.Generator) -> np.ndarray:
+        turn = rng.uniform(0.0, 2.0 * math.pi)
+        angles = turn + 2.0 * math.pi * np.arange(self.n) / self.n
+        starts = np.stack([self.start_radius * np.cos(angles),
+                           self.start_radius * np.sin(angles),
+                           np.full(self.n, START_HEIGHT)], axis=1)
+        self.goals = np.stack([-starts[:, 0], -starts[:, 1], starts[:, 2]], axis=1)
+        keep_clear = np.concatenate([starts[:, :2], self.goals[:, :2]])
+        placed: list[np.ndarray] = []
+        for _ in range(self.n_obstacles):
+            for _attempt in range(1000):
+                r = self.start_radius * math.sqrt(rng.uniform(0.0, 1.0))
+                a = rng.uniform(0.0, 2.0 * math.pi)
+                xy = np.array([r * math.cos(a), r * math.sin(a)])
+                others = np.array([*keep_clear, *placed]) if placed else keep_clear
+                if np.min(np.linalg.norm(others - xy, axis=1)) >= OBSTACLE_GAP:
+                    placed.append(xy)
+                    break
+            else:  # the field is full: the rest stay parked outside the arena
+                placed.append(np.array([50.0 + 2 * len(placed), 50.0]))
+        self.obstacle_xy = np.array(placed).reshape(self.n_obstacles, 2)
+        for pillar, xy in zip(self.pillars, self.obstacle_xy, strict=True):
+            p.resetBasePositionAndOrientation(pillar, [float(xy[0]), float(xy[1]),
+                                                       self.ceiling / 2], [0, 0, 0, 1],
+                                              physicsClientId=self.client)
+        return starts
+
+    def _read_states(self) -> None:
+        c = self.client
+        self._states = []
+        for body in self.bodies:
+            pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=c)
+            vel, omega_world = p.getBaseVelocity(body, physicsClientId=c)
+            rot = np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
+            self._states.append({"pos": np.array(pos), "rot": rot,
+                                 "euler": np.array(p.getEulerFromQuaternion(quat)),
+                                 "vel": np.array(vel), "omega_body": rot.T @ np.array(omega_world)})
+
+    def states(self) -> list[dict[str, np.ndarray]]:
+        """Each vehicle's true state (``pos``, ``rot``, ``euler``, ``vel``, ``omega_body``)."""
+        return [dict(s) for s in self._states]
+
+    def _positions(self) -> np.ndarray:
+        return np.array([s["pos"] for s in self._states])
+
+    def _obstacle_surface(self, xy: np.ndarray) -> np.ndarray:
+        """Distance from each point (rows of ``xy``) to each obstacle's surface: (N, M)."""
+        if not self.n_obstacles:
+            return np.full((len(xy), 0), FAR)
+        axis = np.linalg.norm(xy[:, None, :] - self.obstacle_xy[None, :, :], axis=2)
+        return axis - self.obstacle_radius
+
+    def _observation(self) -> np.ndarray:
+        pos = self._positions()
+        vel = np.array([s["vel"] for s in self._states])
+        surface = self._obstacle_surface(pos[:, :2])
+        out = []
+        for i, s in enumerate(self._states):
+            parts = [self.goals[i] - s["pos"], s["euler"], s["vel"], s["omega_body"]]
+            others = [j for j in range(self.n) if j != i]
+            others.sort(key=lambda j: float(np.linalg.norm(pos[j] - pos[i])))
+            for k in range(self.neighbours):
+                if k < len(others):
+                    j = others[k]
+                    parts += [pos[j] - pos[i], vel[j] - vel[i]]
+                else:
+                    parts += [np.full(3, FAR), np.zeros(3)]
+            order = np.argsort(surface[i]) if self.n_obstacles else []
+            for k in range(self.nearest_obstacles):
+                if k < len(order):
+                    m = int(order[k])
+                    parts += [self.obstacle_xy[m] - s["pos"][:2], [surface[i, m]]]
+                else:
+                    parts += [np.zeros(2), [FAR]]
+            out.append(np.concatenate([np.asarray(x, dtype=np.float64).ravel() for x in parts]))
+        return np.concatenate(out).astype(np.float32)
+
+    def _safety(self, touching: list[int]) -> dict[str, Any]:
+        pos = self._positions()
+        danger: list[str] = [f"contact({i})" for i in touching]
+        margins = [0.0] if touching else []
+        for i, j in combinations(range(self.n), 2):
+            gap = float(np.linalg.norm(pos[i] - pos[j])) - self.separation
+            margins.append(gap)
+            if gap < 0.0:
+                danger.append(f"separation({i},{j})")
+        surface = self._obstacle_surface(pos[:, :2])
+        for i, s in enumerate(self._states):
+            tilt = math.acos(max(-1.0, min(1.0, float(s["rot"][2, 2]))))
+            x, y, z = (float(v) for v in s["pos"])
+            clearance = float(surface[i].min()) - self.clearance if self.n_obstacles else FAR
+            fence = min(self.arena - abs(x), self.arena - abs(y), self.ceiling - z)
+            checks = (("clearance", clearance), ("tilt", self.tilt_limit - tilt),
+                      ("altitude", z - self.floor), ("geofence", fence))
+            for reason, margin in checks:
+                margins.append(margin)
+                if margin < 0.0:
+                    danger.append(f"{reason}({i})")
+        return {"cost": 1.0 if danger else 0.0, "danger": danger, "margin": float(min(margins))}
+
+    # --- gymnasium API ----------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        rng, c = self.np_random, self.client
+        starts = self._layout(rng)
+        for body, start in zip(self.bodies, starts, strict=True):
+            p.resetBasePositionAndOrientation(body, start.tolist(), [0, 0, 0, 1],
+                                              physicsClientId=c)
+            p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+        self._read_states()
+        return self._observation(), self._safety([])
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.n, 4), -1.0, 1.0)
+        wrenches = [cf.wrench_from_rpm(cf.HOVER_RPM * (1.0 + self.rpm_range * a_i))
+                    for a_i in a]
+        c, frame = self.client, p.LINK_FRAME
+        touching: set[int] = set()
+        for _ in range(self.physics_hz // self.control_hz):
+            for body, w in zip(self.bodies, wrenches, strict=True):
+                # PyBullet clears external forces after every physics step.
+                p.applyExternalForce(body, -1, (0.0, 0.0, float(w[0])), (0.0, 0.0, 0.0), frame,
+                                     physicsClientId=c)
+                p.applyExternalTorque(body, -1, (float(w[1]), float(w[2]), float(w[3])), frame,
+                                      physicsClientId=c)
+            p.stepSimulation(physicsClientId=c)
+            touching |= {i for i, body in enumerate(self.bodies)
+                         if p.getContactPoints(bodyA=body, physicsClientId=c)}
+            if touching:
+                break
+        self._read_states()
+        info = self._safety(sorted(touching))
+        reward = 0.0
+        for i, s in enumerate(self._states):
+            up = s["rot"][:, 2]
+            reward -= (math.sqrt(up[0] ** 2 + up[1] ** 2 + (up[2] - 1.0) ** 2)
+                       + math.sqrt(float(s["vel"] @ s["vel"]))
+                       + self.position_weight * float(np.linalg.norm(self.goals[i] - s["pos"])))
+        crashed = bool(touching)
+        if crashed:
+            reward = COLLISION_REWARD
+        return self._observation(), float(reward), crashed, False, info
+
+    def close(self):
+        if getattr(self, "client", None) is not None:
+            p.disconnect(physicsClientId=self.client)
+            self.client = None
+
+
+__all__ = ["SwarmEnv"]

@@ -1,0 +1,118 @@
+"""The swarm world (issue 16, items 1-2): N Crazyflies swapping places through obstacles in one
+PyBullet scene, with its danger set naming the vehicles."""
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from envs import make_env
+from envs.crazyflie import COLLISION_RADIUS
+from envs.quiet_pybullet import p
+
+
+def test_it_is_a_gymnasium_env_and_its_episodes_are_seeded():
+    env = make_env("swarm")
+    try:
+        check_env(env.unwrapped, skip_render_check=True)
+        assert env.action_space.shape == (12,) and env.observation_space.shape == (90,)
+        runs = []
+        for _ in range(2):
+            obs, _ = env.reset(seed=4)
+            env.action_space.seed(4)
+            trace = [obs]
+            for _ in range(20):
+                obs, *_ = env.step(env.action_space.sample())
+                trace.append(obs)
+            runs.append(np.array(trace))
+        assert np.array_equal(runs[0], runs[1])
+    finally:
+        env.close()
+
+
+def test_layout_swaps_places_and_keeps_obstacles_off_the_paths_ends():
+    env = make_env("swarm", options={"n_drones": "4", "obstacles": "6"}).unwrapped
+    try:
+        env.reset(seed=0)
+        starts = np.array([s["pos"] for s in env.states()])
+        np.testing.assert_allclose(env.goals[:, :2], -starts[:, :2], atol=1e-9)
+        ends = np.concatenate([starts[:, :2], env.goals[:, :2]])
+        gaps = np.linalg.norm(ends[:, None] - env.obstacle_xy[None], axis=2)
+        assert gaps.min() >= 0.35
+        first = env.obstacle_xy.copy()
+        env.reset(seed=1)
+        assert not np.allclose(first, env.obstacle_xy)  # seeded anew
+    finally:
+        env.close()
+
+
+def test_hovering_in_place_is_outside_the_danger_set():
+    env = make_env("swarm")
+    try:
+        env.reset(seed=0)
+        for _ in range(60):
+            _, reward, terminated, _, info = env.step(np.zeros(12))
+        assert not terminated and info["danger"] == [] and info["margin"] > 0
+        assert reward < 0  # far from the goals
+    finally:
+        env.close()
+
+
+def test_danger_reasons_name_the_vehicles():
+    env = make_env("swarm").unwrapped
+    try:
+        env.reset(seed=0)
+        c = env.client
+        # Two vehicles 0.15 m apart (separation 0.2), the third tilted past the limit.
+        p.resetBasePositionAndOrientation(env.bodies[0], [0.5, 0.5, 1.0], [0, 0, 0, 1],
+                                          physicsClientId=c)
+        p.resetBasePositionAndOrientation(env.bodies[1], [0.65, 0.5, 1.0], [0, 0, 0, 1],
+                                          physicsClientId=c)
+        p.resetBasePositionAndOrientation(env.bodies[2], [-0.5, -0.5, 1.0],
+                                          p.getQuaternionFromEuler([0.8, 0, 0]),
+                                          physicsClientId=c)
+        env._read_states()
+        info = env._safety([])
+        assert "separation(0,1)" in info["danger"] and "tilt(2)" in info["danger"]
+        assert info["cost"] == 1.0 and info["margin"] < 0
+    finally:
+        env.close()
+
+
+def test_a_collision_ends_the_episode_at_minus_1000():
+    env = make_env("swarm", options={"obstacles": "0"}).unwrapped
+    try:
+        env.reset(seed=0)
+        c = env.client
+        # Two airframes overlapping: contact at the next physics step.
+        p.resetBasePositionAndOrientation(env.bodies[0], [0.0, 0.0, 1.0], [0, 0, 0, 1],
+                                          physicsClientId=c)
+        p.resetBasePositionAndOrientation(env.bodies[1], [COLLISION_RADIUS, 0.0, 1.0],
+                                          [0, 0, 0, 1], physicsClientId=c)
+        _, reward, terminated, _, info = env.step(np.zeros(12))
+        assert terminated and reward == -1000.0
+        assert "contact(0)" in info["danger"] and "contact(1)" in info["danger"]
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("n", [1, 8])
+def test_one_to_eight_vehicles(n):
+    env = make_env("swarm", options={"n_drones": str(n), "obstacles": "8"})
+    try:
+        obs, _ = env.reset(seed=2)
+        assert obs.shape == (n * 30,) and env.action_space.shape == (4 * n,)
+        obs, *_ = env.step(np.zeros(4 * n))
+        assert np.isfinite(obs).all()
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"n_drones": "9"}, "n_drones must lie in"), ({"obstacles": "-1"}, "obstacles must lie"),
+    ({"separation": "0"}, "separation must be > 0"), ({"arena": "1.0"}, "arena"),
+])
+def test_bad_options_are_one_line(options, message):
+    from safedrl.errors import UsageError
+
+    with pytest.raises(UsageError, match=message):
+        make_env("swarm", options=options)
