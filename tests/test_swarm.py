@@ -116,3 +116,35 @@ def test_bad_options_are_one_line(options, message):
 
     with pytest.raises(UsageError, match=message):
         make_env("swarm", options=options)
+
+
+def _fly(seed, controller):
+    from controllers import make_controller
+
+    env = make_env("swarm")
+    try:
+        rule = make_controller(controller, "safedrl/Swarm-v0", env)
+        obs, _ = env.reset(seed=seed)
+        rule.reset()
+        total, contact = 0.0, False
+        for _ in range(300):
+            obs, reward, terminated, truncated, info = env.step(rule.act(obs))
+            total += reward
+            contact |= any(d.startswith("contact") for d in info["danger"])
+            if terminated or truncated:
+                break
+        world = env.unwrapped
+        distance = np.linalg.norm(world.goals - np.array([s["pos"] for s in world.states()]),
+                                  axis=1)
+        return total, contact, distance
+    finally:
+        env.close()
+
+
+def test_the_rule_controller_swaps_the_vehicles_without_touching():
+    # Measured on 100 seeds (docs/worlds.md): no contact, 0.30 m mean final distance to the
+    # goals, return -1457 against -2160 for hovering in place. Asserted with margins on 4.
+    results = [_fly(seed, "rule") for seed in range(4)]
+    assert not any(contact for _, contact, _ in results)
+    assert np.mean([d.mean() for _, _, d in results]) < 0.8
+    assert np.mean([total for total, _, _ in results]) > -1900.0
