@@ -29,6 +29,8 @@ physics steps, thrust and drag torque applied as one body-frame wrench per physi
   geofence is the square |x|, |y| ≤ ``arena`` and the ``ceiling``). ``info["margin"]`` is the
   smallest signed distance over all of them (m, or rad for the tilt): > 0 outside the set.
 - **Episodes**: 300 decisions (10 s), the registration's ``max_episode_steps``.
+- **Rendering** (``render_mode="rgb_array"``, what ``eval --video`` uses): the arena from above
+  and aside, the obstacles red, the goals as green beads.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ OBSTACLE_GAP = 0.35  # m, an obstacle's axis from every start, goal and other ax
 
 
 class SwarmEnv(gym.Env):
-    metadata = {"render_modes": [], "render_fps": 30}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
     def __init__(self, n_drones: int = 3, obstacles: int = 4, obstacle_radius: float = 0.08,
                  start_radius: float = 1.2, arena: float = 1.8, floor: float = 0.3,
@@ -79,8 +81,8 @@ class SwarmEnv(gym.Env):
         if physics_hz % control_hz:
             raise ValueError(f"physics_hz ({physics_hz}) must be a multiple of control_hz "
                              f"({control_hz})")
-        if render_mode is not None:
-            raise ValueError("the swarm world does not render yet")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.n, self.n_obstacles = int(n_drones), int(obstacles)
         self.obstacle_radius, self.start_radius = float(obstacle_radius), float(start_radius)
         self.arena, self.floor, self.ceiling = float(arena), float(floor), float(ceiling)
@@ -117,6 +119,15 @@ class SwarmEnv(gym.Env):
         self.goals = np.zeros((self.n, 3))
         self.obstacle_xy = np.zeros((self.n_obstacles, 2))
         self._states: list[dict[str, np.ndarray]] = []
+        self._goal_marks: list[int] = []
+        if render_mode == "rgb_array":  # visual-only: no collision shape, no physics
+            for pillar in self.pillars:  # the obstacles drawn red: their surfaces are danger
+                p.changeVisualShape(pillar, -1, rgbaColor=[0.85, 0.3, 0.3, 1],
+                                    physicsClientId=c)
+            mark = p.createVisualShape(p.GEOM_SPHERE, radius=0.03,
+                                       rgbaColor=[0.1, 0.8, 0.2, 1], physicsClientId=c)
+            self._goal_marks = [p.createMultiBody(0.0, -1, mark, [0.0, 0.0, -5.0],
+                                                  physicsClientId=c) for _ in range(self.n)]
 
     # --- layout and state -------------------------------------------------------------------
 
@@ -141,6 +152,9 @@ class SwarmEnv(gym.Env):
             else:  # the field is full: the rest stay parked outside the arena
                 placed.append(np.array([50.0 + 2 * len(placed), 50.0]))
         self.obstacle_xy = np.array(placed).reshape(self.n_obstacles, 2)
+        for mark, goal in zip(self._goal_marks, self.goals, strict=False):
+            p.resetBasePositionAndOrientation(mark, goal.tolist(), [0, 0, 0, 1],
+                                              physicsClientId=self.client)
         for pillar, xy in zip(self.pillars, self.obstacle_xy, strict=True):
             p.resetBasePositionAndOrientation(pillar, [float(xy[0]), float(xy[1]),
                                                        self.ceiling / 2], [0, 0, 0, 1],
@@ -263,6 +277,20 @@ class SwarmEnv(gym.Env):
         if crashed:
             reward = COLLISION_REWARD
         return self._observation(), float(reward), crashed, False, info
+
+    def render(self):
+        """The arena from above and aside: vehicles, obstacles (the pillars) and goals (green)."""
+        if self.render_mode != "rgb_array":
+            return None
+        c = self.client
+        middle = [0.0, 0.0, 0.5 * (self.floor + self.ceiling)]
+        eye = [1.4 * self.arena, -1.4 * self.arena, 1.6 * self.ceiling]
+        view = p.computeViewMatrix(eye, middle, [0, 0, 1], physicsClientId=c)
+        proj = p.computeProjectionMatrixFOV(fov=50.0, aspect=4.0 / 3.0, nearVal=0.05,
+                                            farVal=20.0, physicsClientId=c)
+        _, _, rgba, _, _ = p.getCameraImage(480, 360, view, proj,
+                                           renderer=p.ER_TINY_RENDERER, physicsClientId=c)
+        return np.asarray(rgba, dtype=np.uint8).reshape(360, 480, 4)[:, :, :3]
 
     def close(self):
         if getattr(self, "client", None) is not None:

@@ -148,3 +148,16 @@ def test_the_rule_controller_swaps_the_vehicles_without_touching():
     assert not any(contact for _, contact, _ in results)
     assert np.mean([d.mean() for _, _, d in results]) < 0.8
     assert np.mean([total for total, _, _ in results]) > -1900.0
+
+
+def test_it_renders_its_obstacles_red_and_the_same_episodes(tmp_path):
+    from safedrl.app import evaluate_decider
+
+    plain = evaluate_decider("rule", "swarm", episodes=1).summary(0.05)
+    filmed = evaluate_decider("rule", "swarm", episodes=1, video=tmp_path / "v")
+    assert filmed.summary(0.05)["return_mean"] == plain["return_mean"]
+    import imageio.v3 as iio
+
+    frame = iio.imread(next((tmp_path / "v").glob("*.mp4")), index=5)
+    r, g, b = (frame[..., i].astype(int) for i in range(3))
+    assert frame.shape == (360, 480, 3) and ((r > 120) & (r > 2 * g) & (r > 2 * b)).sum() > 200
