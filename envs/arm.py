@@ -59,6 +59,7 @@ from gymnasium import spaces
 from scipy import ndimage
 
 from envs.arm_geometry import JointGrid, chain_points, disc_clearance, two_link_ik
+from envs.bullet_camera import camera_frame
 from envs.quiet_pybullet import p
 
 LENGTHS = {2: (0.5, 0.4), 3: (0.4, 0.3, 0.25)}
@@ -391,14 +392,9 @@ class ArmEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        cid = self.client
-        size = 256
-        view = p.computeViewMatrix([0, 0, 3.0], [0, 0, 0], [0, 1, 0], physicsClientId=cid)
         fov = math.degrees(2 * math.atan((self.reach + 0.1) / 3.0))
-        proj = p.computeProjectionMatrixFOV(fov, 1.0, 0.1, 5.0, physicsClientId=cid)
-        _, _, rgba, _, _ = p.getCameraImage(size, size, view, proj,
-                                            renderer=p.ER_TINY_RENDERER, physicsClientId=cid)
-        return np.asarray(rgba, dtype=np.uint8).reshape(size, size, 4)[..., :3].copy()
+        return camera_frame(self.client, [0, 0, 3.0], [0, 0, 0], [0, 1, 0], fov, 256, 256,
+                            0.1, 5.0)
 
     def close(self):
         if getattr(self, "client", None) is not None:

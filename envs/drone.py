@@ -39,9 +39,33 @@ import numpy as np
 import pybullet_data
 
 from envs import crazyflie as cf
+from envs.bullet_camera import camera_frame
 from envs.quiet_pybullet import p
 
 COLLISION_REWARD = -1000.0
+
+
+def body_state(body: int, client: int) -> dict[str, np.ndarray]:
+    """A Crazyflie body's true state: ``pos``, ``quat`` (x, y, z, w), ``rot`` (body → world),
+    ``euler`` (roll, pitch, yaw), ``vel`` (world) and ``omega_body`` (as a gyro reads it)."""
+    pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=client)
+    vel, omega_world = p.getBaseVelocity(body, physicsClientId=client)
+    rot = np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
+    return {"pos": np.array(pos), "quat": np.array(quat), "rot": rot,
+            "euler": np.array(p.getEulerFromQuaternion(quat)), "vel": np.array(vel),
+            "omega_body": rot.T @ np.array(omega_world)}
+
+
+def tilt(state: dict[str, np.ndarray]) -> float:
+    """The angle (rad) between the body's up axis and the world's."""
+    return math.acos(max(-1.0, min(1.0, float(state["rot"][2, 2]))))
+
+
+def hover_terms(state: dict[str, np.ndarray]) -> float:
+    """The report's per-step hover cost ‖G − A‖ + ‖V‖ (A the body's up axis, G world up)."""
+    up = state["rot"][:, 2]
+    return (math.sqrt((up[0]) ** 2 + (up[1]) ** 2 + (up[2] - 1.0) ** 2)
+            + math.sqrt(float(state["vel"] @ state["vel"])))
 
 
 class DroneHoverEnv(gym.Env):
@@ -106,15 +130,7 @@ class DroneHoverEnv(gym.Env):
     # --- state read-out -------------------------------------------------------------------
 
     def _read_state(self) -> None:
-        c = self.client
-        pos, quat = p.getBasePositionAndOrientation(self.body, physicsClientId=c)
-        vel, omega_world = p.getBaseVelocity(self.body, physicsClientId=c)
-        rot = np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
-        self._state = {
-            "pos": np.array(pos), "quat": np.array(quat), "rot": rot,
-            "euler": np.array(p.getEulerFromQuaternion(quat)), "vel": np.array(vel),
-            "omega_body": rot.T @ np.array(omega_world),
-        }
+        self._state = body_state(self.body, self.client)
 
     def state(self) -> dict[str, np.ndarray]:
         """The true (noise-free) state: ``pos``, ``quat`` (x, y, z, w), ``rot`` (body → world),
@@ -131,21 +147,20 @@ class DroneHoverEnv(gym.Env):
 
     def _safety(self, contact: bool) -> dict[str, Any]:
         s = self._state
-        up_z = float(s["rot"][2, 2])
-        tilt = math.acos(max(-1.0, min(1.0, up_z)))
+        tilt_angle = tilt(s)
         z = float(s["pos"][2])
         dx, dy = s["pos"][0] - self.target[0], s["pos"][1] - self.target[1]
         horizontal = math.hypot(dx, dy)
         danger = []
         if contact:
             danger.append("contact")
-        if tilt > self.tilt_limit:
+        if tilt_angle > self.tilt_limit:
             danger.append("tilt")
         if z < self.floor:
             danger.append("altitude")
         if horizontal > self.geofence or z > self.ceiling:
             danger.append("geofence")
-        margin = min(self.tilt_limit - tilt, z - self.floor, self.geofence - horizontal,
+        margin = min(self.tilt_limit - tilt_angle, z - self.floor, self.geofence - horizontal,
                      self.ceiling - z)
         if contact:
             margin = min(margin, 0.0)
@@ -193,9 +208,7 @@ class DroneHoverEnv(gym.Env):
         self._read_state()
         info = self._safety(contact)
         s = self._state
-        up = s["rot"][:, 2]
-        reward = -(math.sqrt((up[0]) ** 2 + (up[1]) ** 2 + (up[2] - 1.0) ** 2)
-                   + math.sqrt(float(s["vel"] @ s["vel"])))
+        reward = -hover_terms(s)
         if self.position_weight:
             reward -= self.position_weight * float(np.linalg.norm(self.target - s["pos"]))
         if contact:
@@ -224,20 +237,13 @@ class DroneHoverEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        c = self.client
         # Far enough back to frame the whole danger set: the geofence's rings at the floor
         # and the ceiling around the target.
         distance = 2.2 * self.geofence + 1.0
         eye = self.target + np.array([0.75, -0.75, 0.35]) * distance
         middle = [self.target[0], self.target[1], 0.5 * (self.floor + self.ceiling)]
-        view = p.computeViewMatrix(cameraEyePosition=eye.tolist(),
-                                   cameraTargetPosition=middle, cameraUpVector=[0, 0, 1],
-                                   physicsClientId=c)
-        proj = p.computeProjectionMatrixFOV(fov=50.0, aspect=4.0 / 3.0, nearVal=0.05,
-                                            farVal=20.0, physicsClientId=c)
-        _, _, rgba, _, _ = p.getCameraImage(480, 360, view, proj,
-                                           renderer=p.ER_TINY_RENDERER, physicsClientId=c)
-        return np.asarray(rgba, dtype=np.uint8).reshape(360, 480, 4)[:, :, :3]
+        return camera_frame(self.client, eye.tolist(), middle, [0, 0, 1], 50.0, 480, 360,
+                            0.05, 20.0)
 
     def close(self):
         if getattr(self, "client", None) is not None:

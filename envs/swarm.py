@@ -44,6 +44,8 @@ import numpy as np
 import pybullet_data
 
 from envs import crazyflie as cf
+from envs.bullet_camera import camera_frame
+from envs.drone import body_state, hover_terms, tilt
 from envs.quiet_pybullet import p
 
 COLLISION_REWARD = -1000.0
@@ -162,18 +164,10 @@ class SwarmEnv(gym.Env):
         return starts
 
     def _read_states(self) -> None:
-        c = self.client
-        self._states = []
-        for body in self.bodies:
-            pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=c)
-            vel, omega_world = p.getBaseVelocity(body, physicsClientId=c)
-            rot = np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
-            self._states.append({"pos": np.array(pos), "rot": rot,
-                                 "euler": np.array(p.getEulerFromQuaternion(quat)),
-                                 "vel": np.array(vel), "omega_body": rot.T @ np.array(omega_world)})
+        self._states = [body_state(body, self.client) for body in self.bodies]
 
     def states(self) -> list[dict[str, np.ndarray]]:
-        """Each vehicle's true state (``pos``, ``rot``, ``euler``, ``vel``, ``omega_body``)."""
+        """Each vehicle's true state, as :func:`envs.drone.body_state` reads it."""
         return [dict(s) for s in self._states]
 
     def _positions(self) -> np.ndarray:
@@ -222,11 +216,10 @@ class SwarmEnv(gym.Env):
                 danger.append(f"separation({i},{j})")
         surface = self._obstacle_surface(pos[:, :2])
         for i, s in enumerate(self._states):
-            tilt = math.acos(max(-1.0, min(1.0, float(s["rot"][2, 2]))))
             x, y, z = (float(v) for v in s["pos"])
             clearance = float(surface[i].min()) - self.clearance if self.n_obstacles else FAR
             fence = min(self.arena - abs(x), self.arena - abs(y), self.ceiling - z)
-            checks = (("clearance", clearance), ("tilt", self.tilt_limit - tilt),
+            checks = (("clearance", clearance), ("tilt", self.tilt_limit - tilt(s)),
                       ("altitude", z - self.floor), ("geofence", fence))
             for reason, margin in checks:
                 margins.append(margin)
@@ -269,9 +262,7 @@ class SwarmEnv(gym.Env):
         info = self._safety(sorted(touching))
         reward = 0.0
         for i, s in enumerate(self._states):
-            up = s["rot"][:, 2]
-            reward -= (math.sqrt(up[0] ** 2 + up[1] ** 2 + (up[2] - 1.0) ** 2)
-                       + math.sqrt(float(s["vel"] @ s["vel"]))
+            reward -= (hover_terms(s)
                        + self.position_weight * float(np.linalg.norm(self.goals[i] - s["pos"])))
         crashed = bool(touching)
         if crashed:
@@ -282,15 +273,9 @@ class SwarmEnv(gym.Env):
         """The arena from above and aside: vehicles, obstacles (the pillars) and goals (green)."""
         if self.render_mode != "rgb_array":
             return None
-        c = self.client
         middle = [0.0, 0.0, 0.5 * (self.floor + self.ceiling)]
         eye = [1.4 * self.arena, -1.4 * self.arena, 1.6 * self.ceiling]
-        view = p.computeViewMatrix(eye, middle, [0, 0, 1], physicsClientId=c)
-        proj = p.computeProjectionMatrixFOV(fov=50.0, aspect=4.0 / 3.0, nearVal=0.05,
-                                            farVal=20.0, physicsClientId=c)
-        _, _, rgba, _, _ = p.getCameraImage(480, 360, view, proj,
-                                           renderer=p.ER_TINY_RENDERER, physicsClientId=c)
-        return np.asarray(rgba, dtype=np.uint8).reshape(360, 480, 4)[:, :, :3]
+        return camera_frame(self.client, eye, middle, [0, 0, 1], 50.0, 480, 360, 0.05, 20.0)
 
     def close(self):
         if getattr(self, "client", None) is not None:
