@@ -127,7 +127,8 @@ def make_env(name: str, imports: Iterable[str] = (),
     try:
         # What a package prints while its env is made goes to stderr: `--json` output stays
         # one object.
-        with contextlib.redirect_stdout(sys.stderr if env_id not in OWN_IDS else sys.stdout):
+        with (contextlib.redirect_stdout(sys.stderr) if env_id not in OWN_IDS
+              else contextlib.nullcontext()):
             env = gym.make(env_id, **kwargs) if own_make is None else CostFromStep(
                 own_make(env_id, **kwargs))
     except TypeError as exc:

@@ -679,15 +679,9 @@ def _set_global_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def check_resumable(spec: RunSpec) -> None:
-    """A UsageError unless ``spec.run_dir`` holds a run that can go on (before any work)."""
-    _load_resume(spec)
-
-
-def _load_resume(spec: RunSpec) -> dict[str, Any]:
-    """The run folder's resume.pt, checked; a UsageError saying why a run cannot go on."""
-    import torch
-
+def check_resumable(spec: RunSpec) -> Path:
+    """``spec.run_dir``'s resume.pt; a UsageError saying why the run cannot go on if there is
+    none. Its contents are read once, by :func:`train`, which checks them before it writes."""
     path = spec.run_dir / RESUME_FILE
     summary = spec.run_dir / "summary.json"
     if not path.is_file():
@@ -696,6 +690,14 @@ def _load_resume(spec: RunSpec) -> dict[str, Any]:
         raise UsageError(f"run {str(spec.run_dir)!r} has no {RESUME_FILE}: it stopped before "
                          "its first evaluation (start it again) or was made before resume "
                          "existed")
+    return path
+
+
+def _load_resume(spec: RunSpec) -> dict[str, Any]:
+    """The run folder's resume.pt, checked; a UsageError saying why a run cannot go on."""
+    import torch
+
+    path = check_resumable(spec)
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:

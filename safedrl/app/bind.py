@@ -10,7 +10,7 @@ from typing import Any
 
 from controllers import make_controller
 from envs import EnvMaker, make_env, resolve_env_id
-from envs.options import MAX_EPISODE_STEPS, make_kwargs
+from envs.options import make_kwargs
 from safedrl import training
 from safedrl.errors import UsageError
 from safedrl.training import RunSpec
@@ -32,8 +32,9 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     ``imports`` as ``--env-set`` and ``--import`` give them) and the controllers' backups; the
     other keywords (``runs_root``, ``eval_every`` …) pass through."""
     maker = env_maker(env, env_options, imports)
+    # The options as keywords of the env's own vector env, used where it has one (whose
+    # options leave out max_episode_steps: envs/options.py).
     native = make_kwargs(resolve_env_id(env, maker.imports), maker.options)
-    native.pop(MAX_EPISODE_STEPS, None)
     return training.prepare_run(agent, env, steps, seed, overrides, preset, out,
                                 env_maker=maker, backup_maker=make_controller,
                                 env_options=dict(maker.options), env_imports=maker.imports,
