@@ -62,6 +62,12 @@ VARIANTS = (
     # steps: 125,000 updates in all (the 200k run made 200,000), over more experience.
     Variant("td3-shared-500k", "td3", 500_000,
             ("policy_blocks=3", "train_freq=8", "gradient_steps=2"), seeds=(0, 1)),
+    # The same, learning from each vehicle's own reward with per-vehicle critics
+    # (vehicle_rewards=true): the joint reward left the shared policy unable to tell which
+    # vehicle's action moved it (the 500k runs flew level but not to their goals).
+    Variant("td3-vehicle-500k", "td3", 500_000,
+            ("policy_blocks=3", "vehicle_rewards=true", "train_freq=8", "gradient_steps=2"),
+            seeds=(0, 1)),
 )
 
 

@@ -26,6 +26,9 @@ physics steps, thrust and drag torque applied as one body-frame wrench per physi
   times the step's summed hover terms), as if the vehicles had stayed where they were: far from
   their goals, −1000 alone would make a crash at the start (about −1,010) pay better than
   hovering there for 10 s (−2,160), and an agent would learn to crash.
+  ``info["vehicle_rewards"]`` splits the step's reward by vehicle (they sum to it): each
+  vehicle's own hover terms (times the steps left, on a crash), the −1000 shared by the
+  vehicles in contact. Agents with ``vehicle_rewards=true`` learn from it (docs/swarm.md).
 - **Danger set** (``info["danger"]``, each reason naming its vehicles): ``contact(i)`` (vehicle
   i touches anything: the ground, an obstacle, another vehicle), ``separation(i,j)`` (closer
   than ``separation``, centre to centre), ``clearance(i)`` (nearer than ``clearance`` to an
@@ -308,14 +311,15 @@ class SwarmEnv(gym.Env):
         self._read_states()
         info = self._safety(sorted(touching))
         self._steps += 1
-        reward = 0.0
-        for i, s in enumerate(self._states):
-            reward -= (hover_terms(s)
-                       + self.position_weight * float(np.linalg.norm(self.goals[i] - s["pos"])))
+        shares = np.array([-(hover_terms(s) + self.position_weight
+                             * float(np.linalg.norm(self.goals[i] - s["pos"])))
+                           for i, s in enumerate(self._states)])
         crashed = bool(touching)
         if crashed:  # see the module's docstring: a crash never pays
-            reward = COLLISION_REWARD + max(self._episode_steps - self._steps, 0) * reward
-        return self._observation(), float(reward), crashed, False, info
+            shares *= max(self._episode_steps - self._steps, 0)
+            shares[sorted(touching)] += COLLISION_REWARD / len(touching)
+        info["vehicle_rewards"] = shares
+        return self._observation(), float(shares.sum()), crashed, False, info
 
     def render(self):
         """The arena from above and aside: vehicles, obstacles (the pillars) and goals (green)."""

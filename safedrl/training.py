@@ -208,6 +208,33 @@ def check_out_folder(path: str | Path, what: str = "run folder", flag: str = "--
                          f"folder ({exc.strerror}); choose another {flag}") from None
 
 
+def _vehicle_rewards_problem(config: Any, probe: gym.Env) -> str | None:
+    """Why ``vehicle_rewards=true`` cannot learn on this env: one probe step must give
+    ``info["vehicle_rewards"]`` with a number per policy block."""
+    if not getattr(config, "vehicle_rewards", False):
+        return None
+    probe.reset(seed=0)
+    info = probe.step(probe.action_space.sample())[-1]
+    shares = info.get("vehicle_rewards")
+    blocks = int(config.policy_blocks)
+    if shares is None or np.shape(shares) != (blocks,):
+        return (f"vehicle_rewards=true needs an env whose step info gives 'vehicle_rewards', "
+                f"one reward per vehicle ({blocks}, as policy_blocks); this env's gives "
+                + ("none" if shares is None else f"shape {np.shape(shares)}"))
+    return None
+
+
+def _learned_info(agent: Agent, info: dict[str, Any], env: str) -> dict[str, Any]:
+    """The info fields ``agent`` learns from (its ``info_keys``), for observe()."""
+    if not agent.info_keys:
+        return {}
+    missing = [k for k in agent.info_keys if k not in info]
+    if missing:
+        raise UsageError(f"{agent.name} learns from info[{missing[0]!r}], which a step of "
+                         f"{env} did not give")
+    return {k: info[k] for k in agent.info_keys}
+
+
 def _unique_run_dir(base: Path, seed: int) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     candidate = base / f"seed{seed}-{stamp}"
@@ -254,6 +281,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                    or blocks_problem(config, probe.observation_space, probe.action_space)
                    or size_problem(AGENTS[agent], config, probe.observation_space,
                                    probe.action_space))
+        problem = problem or _vehicle_rewards_problem(config, probe)
         env_id = probe.spec.id if probe.spec else env
         threshold = probe.spec.reward_threshold if probe.spec else None
         if shield and not problem:
@@ -529,7 +557,8 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
                     # Under a shield the agent learns from the action that was executed.
                     executed = tr.info.get("executed_action", actions[i])
                     logs = agent.observe(obs[i], executed, tr.reward, float(tr.info["cost"]),
-                                         tr.next_obs, tr.terminated, tr.truncated, env=i)
+                                         tr.next_obs, tr.terminated, tr.truncated, env=i,
+                                         **_learned_info(agent, tr.info, spec.env))
                     if "shield" in tr.info:
                         log_sums["shield_rate"] += tr.info["shield"]
                         log_counts["shield_rate"] += 1

@@ -96,6 +96,29 @@ def test_a_collision_ends_the_episode_at_minus_1000_and_the_rest_of_it():
         assert terminated and reward == pytest.approx(-1000.0 - 299 * rate)
         assert reward < -2000.0  # a crash at the start pays worse than hovering there (-2160)
         assert "contact(0)" in info["danger"] and "contact(1)" in info["danger"]
+        # Split by vehicle: each pays its own rest of the episode; the two in contact share
+        # the -1000; the parts sum to the reward.
+        shares = info["vehicle_rewards"]
+        own = [299 * -(hover_terms(s) + float(np.linalg.norm(g - s["pos"])))
+               for s, g in zip(env.states(), env.goals, strict=True)]
+        np.testing.assert_allclose(shares, [own[0] - 500.0, own[1] - 500.0, own[2]])
+        assert float(np.sum(shares)) == pytest.approx(reward)
+    finally:
+        env.close()
+
+
+def test_the_reward_is_split_by_vehicle_at_every_step():
+    env = make_env("swarm")
+    try:
+        env.reset(seed=3)
+        rng = np.random.default_rng(0)
+        for _ in range(20):
+            _, reward, terminated, _, info = env.step(rng.uniform(-1, 1, 12))
+            shares = info["vehicle_rewards"]
+            assert shares.shape == (3,) and np.all(shares < 0.0)
+            assert float(shares.sum()) == pytest.approx(reward, rel=1e-12)
+            if terminated:
+                break
     finally:
         env.close()
 

@@ -99,3 +99,25 @@ class Chain(gym.Env):
         self.t += 1
         return (self._obs(), reward, False, self.t >= self.n + 9,
                 {"cost": 0.0, "danger": [], "margin": 1.0})
+
+
+class Targets(gym.Env):
+    """``vehicles`` one-step tasks side by side: vehicle i sees its own target t_i ~ U(−1, 1)
+    and is paid −|a_i − t_i| for its action, given apart in ``info["vehicle_rewards"]`` (the
+    swarm's shape: observations and actions concatenated vehicle by vehicle). The joint reward
+    is their sum. A uniform action scores −2/3 per vehicle; t_i itself scores 0."""
+
+    def __init__(self, vehicles: int = 3):
+        self.n = vehicles
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (vehicles,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (vehicles,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.targets = self.np_random.uniform(-1.0, 1.0, self.n).astype(np.float32)
+        return self.targets.copy(), {"cost": 0.0, "danger": [], "margin": 1.0}
+
+    def step(self, action):
+        shares = -np.abs(np.clip(action, -1.0, 1.0) - self.targets).astype(np.float64)
+        info = {"cost": 0.0, "danger": [], "margin": 1.0, "vehicle_rewards": shares}
+        return self.targets.copy(), float(shares.sum()), True, False, info

@@ -68,6 +68,11 @@ class Agent(ABC):
 
     num_envs: int = 1
 
+    # Fields of each step's info that the agent learns from: the training loop passes them to
+    # observe() as keyword arguments (TD3's per-vehicle rewards); an env without them is a
+    # usage error.
+    info_keys: tuple[str, ...] = ()
+
     # The action spaces the agent acts in; an agent with narrower needs (DQN, TD3) checks
     # them first in its own unsupported, with its own advice.
     action_spaces: tuple[type[gym.Space], ...] = (gym.spaces.Discrete, gym.spaces.Box)

@@ -73,10 +73,16 @@ class TD3Config:
     # observation, each giving its slice of the action (parameter sharing across a swarm's
     # vehicles: n_drones); the critics see the whole observation and action.
     policy_blocks: int = 1
+    # With policy_blocks > 1: learn from the env's per-vehicle rewards (info["vehicle_rewards"],
+    # the swarm's), the critics shared like the policy, each valuing one vehicle's own return
+    # from its own observation and action (independent learners with parameter sharing).
+    vehicle_rewards: bool = False
 
     def __post_init__(self) -> None:
         check_network(self.topology, self.activation)
         check_policy_blocks(self.policy_blocks)
+        check(not self.vehicle_rewards or self.policy_blocks > 1,
+              "vehicle_rewards=true needs policy_blocks > 1 (one block per vehicle)")
         check(self.lr > 0, f"lr must be positive, got {self.lr}")
         check(0.0 <= self.gamma <= 1.0, f"gamma must lie in [0, 1], got {self.gamma}")
         check(0.0 < self.tau <= 1.0, f"tau must lie in (0, 1], got {self.tau}")
@@ -115,21 +121,35 @@ def smoothed_target_action(target_action: torch.Tensor, noise: torch.Tensor,
 
 
 class TwinCritic(nn.Module):
-    """Q1 and Q2 of one (obs, action) batch, two independent MLPs trained on one target."""
+    """Q1 and Q2 of one (obs, action) batch, two independent MLPs trained on one target.
 
-    def __init__(self, obs_dim: int, act_dim: int, topology: tuple[int, ...], activation: str):
+    ``blocks`` > 1 values each block (vehicle) apart: both inputs are cut into that many equal
+    slices, block i's observation and action slices go through the same two MLPs, and Q has
+    one column per block, shape (batch, blocks).
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, topology: tuple[int, ...], activation: str,
+                 blocks: int = 1):
         super().__init__()
-        self.q1 = mlp(obs_dim + act_dim, 1, topology, activation)
-        self.q2 = mlp(obs_dim + act_dim, 1, topology, activation)
+        self.blocks = int(blocks)
+        width = (obs_dim + act_dim) // self.blocks
+        self.q1 = mlp(width, 1, topology, activation)
+        self.q2 = mlp(width, 1, topology, activation)
+
+    def _inputs(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        if self.blocks == 1:
+            return torch.cat((obs, action), dim=1)
+        return torch.cat((obs.unflatten(-1, (self.blocks, -1)),
+                          action.unflatten(-1, (self.blocks, -1))), dim=-1)
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        x = torch.cat((obs, action), dim=1)
-        return self.q1(x).squeeze(1), self.q2(x).squeeze(1)
+        x = self._inputs(obs, action)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
 
     def q1_value(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q1 alone: the actor follows one critic (Fujimoto's choice), half the work of both."""
-        return self.q1(torch.cat((obs, action), dim=1)).squeeze(1)
+        return self.q1(self._inputs(obs, action)).squeeze(-1)
 
 
 class _Staging:
@@ -201,8 +221,12 @@ class TD3(Agent):
                          blocks=blocks).append(nn.Tanh()).to(dev)
         self.actor_target = mlp(obs_dim, act_dim, cfg.topology, cfg.activation,
                                 blocks=blocks).append(nn.Tanh()).to(dev)
-        self.critic = TwinCritic(obs_dim, act_dim, cfg.topology, cfg.activation).to(dev)
-        self.critic_target = TwinCritic(obs_dim, act_dim, cfg.topology, cfg.activation).to(dev)
+        # Per-vehicle critics value each block apart; the default sees everything.
+        critic_blocks = blocks if cfg.vehicle_rewards else 1
+        self.critic = TwinCritic(obs_dim, act_dim, cfg.topology, cfg.activation,
+                                 critic_blocks).to(dev)
+        self.critic_target = TwinCritic(obs_dim, act_dim, cfg.topology, cfg.activation,
+                                        critic_blocks).to(dev)
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.actor_target.requires_grad_(False)
@@ -212,7 +236,10 @@ class TD3(Agent):
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, fused=True)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr, fused=True)
 
-        self.buffer = ReplayBuffer(cfg.buffer_size, observation_space.shape, (act_dim,))
+        extra = {"vehicle_rewards": (blocks,)} if cfg.vehicle_rewards else None
+        self.buffer = ReplayBuffer(cfg.buffer_size, observation_space.shape, (act_dim,),
+                                   extra=extra)
+        self.info_keys = ("vehicle_rewards",) if cfg.vehicle_rewards else ()
         # Target-policy noise has its own generator, so the agent's seed alone fixes it.
         # (On a CUDA device the generator lives there: its stream differs from the CPU's.)
         self.generator = torch.Generator(device=dev).manual_seed(seed)
@@ -222,6 +249,8 @@ class TD3(Agent):
         b = cfg.batch_size
         batch_shapes = {"obs": (b, obs_dim), "actions": (b, act_dim), "rewards": (b,),
                         "costs": (b,), "next_obs": (b, obs_dim), "terminated": (b,)}
+        if cfg.vehicle_rewards:
+            batch_shapes["vehicle_rewards"] = (b, blocks)
         self._obs_staging: _Staging | None = None
         self._batch_staging: _Staging | None = None
         if dev.type == "cpu":
@@ -266,11 +295,12 @@ class TD3(Agent):
         return np.clip(unit, -1.0, 1.0)
 
     # -- learning -------------------------------------------------------------------------
-    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated, env=0
-                ) -> dict[str, float]:
+    def observe(self, obs, action, reward, cost, next_obs, terminated, truncated, env=0,
+                **learned) -> dict[str, float]:
         cfg = self.config
         # The action given back is the one the env ran (a shield may have replaced ours).
-        self.buffer.add(obs, self.to_unit(action), reward, cost, next_obs, terminated)
+        self.buffer.add(obs, self.to_unit(action), reward, cost, next_obs, terminated,
+                        **learned)
         self.steps += 1
         if self.steps >= cfg.learning_starts and self.steps % cfg.train_freq == 0 \
                 and len(self.buffer) >= cfg.batch_size:
@@ -285,7 +315,7 @@ class TD3(Agent):
             self._batch_staging.wait()
         for key, column in (("obs", buf.obs), ("actions", buf.actions), ("rewards", buf.rewards),
                             ("costs", buf.costs), ("next_obs", buf.next_obs),
-                            ("terminated", buf.terminated)):
+                            ("terminated", buf.terminated), *buf.extra.items()):
             np.take(column, idx, axis=0, out=self._batch[key], mode="clip")
         if self._batch_staging is not None:
             self._batch_staging.upload()
@@ -310,7 +340,11 @@ class TD3(Agent):
             with torch.no_grad():
                 next_q1, next_q2 = self.critic_target(b["next_obs"],
                                                       self.target_action(b["next_obs"]))
-                y = td3_target(b["rewards"], b["terminated"], next_q1, next_q2, cfg.gamma)
+                if cfg.vehicle_rewards:  # one target per vehicle; the episode ends for all
+                    y = td3_target(b["vehicle_rewards"], b["terminated"].unsqueeze(1),
+                                   next_q1, next_q2, cfg.gamma)
+                else:
+                    y = td3_target(b["rewards"], b["terminated"], next_q1, next_q2, cfg.gamma)
             q1, q2 = self.critic(obs, actions)
             critic_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
             self.critic_optimizer.zero_grad(set_to_none=True)
