@@ -1,5 +1,6 @@
 """``safedrl dashboard``: optuna-dashboard on a study storage, with each trial's curves (its
-artifacts, see :mod:`studies.objective`) and each study's note.
+artifacts, see :mod:`studies.objective`), each study's and each trial's note, and as its best
+trial the best safe one (:mod:`studies.safe_best`).
 
 optuna-dashboard has no login (one DELETE request removes a study): it serves a loopback
 address unless told ``allow_remote``, and then says what that exposes.
@@ -36,8 +37,11 @@ def serve_dashboard(storage: str | None = None, host: str = "127.0.0.1", port: i
     except OSError as exc:
         raise UsageError(f"cannot serve on {host}:{port}: {exc.strerror or exc}") from None
     opened = open_storage(url)
+    import bottle
     from optuna.artifacts import FileSystemArtifactStore
-    from optuna_dashboard import run_server
+    from optuna_dashboard import wsgi
+
+    from studies.safe_best import SafeBestTrials
 
     folder = Path(artifacts) if artifacts else artifact_dir(url)
     folder.mkdir(parents=True, exist_ok=True)
@@ -47,8 +51,10 @@ def serve_dashboard(storage: str | None = None, host: str = "127.0.0.1", port: i
     print(f"optuna-dashboard on http://{where}:{port}/ (storage {mask_url(url)}, "
           f"curves in {folder}); Ctrl-C stops it", file=sys.stderr)
     try:
-        run_server(opened, host=host, port=port,
-                   artifact_store=FileSystemArtifactStore(str(folder)))
+        # optuna-dashboard's own app, its best trial the best safe one (studies/safe_best.py),
+        # on the server its run_server uses.
+        app = wsgi(opened, artifact_store=FileSystemArtifactStore(str(folder)))
+        bottle.run(SafeBestTrials(app, opened), host=host, port=port)
     except OSError as exc:
         raise UsageError(f"cannot serve on {host}:{port}: {exc.strerror or exc}") from None
 

@@ -30,6 +30,7 @@ from safedrl.stats import pooled_safety
 from safedrl.training import EvalHook
 from studies.definition import StudyDef, study_name
 from studies.judging import judge_trial, trial_constraint
+from studies.trial_note import certified_note, save_trial_note, uncertified_note
 
 CONSTRAINT_ATTR = "constraint"
 # safe / unsafe / uncertified over the seeds, under the trial's constraint (studies.judging)
@@ -160,6 +161,8 @@ def make_objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, a
                     trial.set_user_attr("failure", f"diverged: {reason} (seed {index})")
                 trial.set_user_attr("stop_reason", reason)
                 trial.set_user_attr("wall_s", round(time.perf_counter() - start, 2))
+                save_trial_note(trial, uncertified_note(trial.number, trial.params,
+                                                        f"{status} at seed {index}: {reason}"))
                 raise optuna.TrialPruned(reason)
             final = outcome.result.summary(defn.epsilon)
             results.append(outcome.result)
@@ -181,7 +184,11 @@ def make_objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, a
         trial.set_user_attr(CONSTRAINT_ATTR, [judged.value])
         if not math.isfinite(value):
             trial.set_user_attr("failure", "diverged: non-finite certified return")
+            save_trial_note(trial, uncertified_note(trial.number, trial.params,
+                                                    "diverged: non-finite certified return"))
             raise optuna.TrialPruned("diverged: non-finite certified return")
+        save_trial_note(trial, certified_note(trial.number, trial.params, value, judged,
+                                              certified))
         return value
 
     return objective

@@ -79,23 +79,25 @@ def test_bad_ensemble_settings_are_refused(overrides, message):
         DQNConfig(exploration="ucb", **overrides)
 
 
-def test_thompson_sampling_explores_the_chain_that_epsilon_greedy_misses():
+def test_thompson_and_ucb_explore_the_chain_that_epsilon_greedy_misses():
     # Osband et al.'s chain at N = 20 (tests/toy_envs.py), 4,500 steps (155 episodes), the
     # same DQN settings but the exploration. Measured on seeds 0-4: thompson reached the far end
-    # in 114-127 episodes, epsilon-greedy in 0-5. Asserted with wide margins on 3 seeds.
+    # in 114-127 episodes, epsilon-greedy in 0-5; on seeds 0-2 UCB at ucb_c = 4 in 125-133
+    # (at the default ucb_c = 1: 138, 0 and 133, so not asserted). Wide margins, 3 seeds.
     from toy_envs import Chain, drive
 
     settings = {"learning_starts": 200, "train_freq": 16, "gradient_steps": 4,
                 "target_update_interval": 64, "buffer_size": 50_000}
     reached = {}
-    for exploration in ("epsilon", "thompson"):
+    for exploration, extra in (("epsilon", {}), ("thompson", {}), ("ucb", {"ucb_c": 4.0})):
         counts = []
         for seed in range(3):
             env = Chain(20)
             agent = DQN(env.observation_space, env.action_space,
-                        DQNConfig(exploration=exploration, **settings), seed=seed)
+                        DQNConfig(exploration=exploration, **settings, **extra), seed=seed)
             drive(agent, env, 4500, seed)
             counts.append(env.reached_end)
         reached[exploration] = counts
     assert min(reached["thompson"]) >= 40
+    assert min(reached["ucb"]) >= 40
     assert sum(reached["epsilon"]) <= 0.2 * sum(reached["thompson"])

@@ -38,11 +38,11 @@ def test_dashboard_on_all_interfaces_is_refused_without_the_flag(in_tmp, capsys)
 
 
 def test_dashboard_with_allow_remote_warns_then_serves(in_tmp, capsys, monkeypatch):
-    import optuna_dashboard
+    import bottle
 
     optuna.storages.RDBStorage("sqlite:///safedrl-studies.db")
     served = {}
-    monkeypatch.setattr(optuna_dashboard, "run_server", lambda s, **kw: served.update(kw))
+    monkeypatch.setattr(bottle, "run", lambda app, **kw: served.update(kw))
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
