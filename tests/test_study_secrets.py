@@ -77,14 +77,14 @@ def test_the_start_line_hides_the_password(in_tmp, capsys, monkeypatch):
 
 
 def test_the_dashboard_banner_hides_the_password(in_tmp, capsys, monkeypatch):
-    import optuna_dashboard
+    import bottle
 
     import studies.dashboard
 
     storage = optuna.storages.RDBStorage("sqlite:///s.db")
     served = {}
     monkeypatch.setattr(studies.dashboard, "open_storage", lambda url, *a: storage)
-    monkeypatch.setattr(optuna_dashboard, "run_server", lambda s, **kw: served.update(kw))
+    monkeypatch.setattr(bottle, "run", lambda app, **kw: served.update(kw))
     assert main(["dashboard", "--storage", SECRET_URL, "--port", str(_port()),
                  "--artifacts", "curves"]) == 0
     out, err = capsys.readouterr()
