@@ -13,6 +13,7 @@ one goes on from its ``resume.pt`` (``safedrl train --resume``), a certification
 
     python benchmarks/swarm_campaign.py --stage train --only ppo-shared,ppo-central --jobs 1
     python benchmarks/swarm_campaign.py --stage certify
+    python benchmarks/swarm_campaign.py --stage train --only td3-vehicle-500k --jobs 1
 
 Runs go under ``runs/swarm_campaign/`` (git-ignored); the certification tables are copied to
 ``benchmarks/results/swarm/``. docs/swarm.md gives the numbers with the machine.
