@@ -82,11 +82,14 @@ def test_safeguard_violates_less_than_ppo_over_seeds(tmp_path):
     assert min(ret for _, ret in safeguard) >= 195.0, safeguard
 
 
-def test_trace_learns_pendulum(tmp_path):
-    # Continuous actions: no entropy bonus (it pushes a Gaussian's std up on a task that needs a
-    # precise torque) and twice ACER's replay ratio. Random play scores about -1,200.
-    spec = prepare_run("trace", "Pendulum-v1", 30_000, 0,
-                       overrides={"ent_coef": 0.0, "replay_ratio": 8}, out=tmp_path / "run",
+@pytest.mark.parametrize("seed", [0, 1])
+def test_trace_learns_pendulum_with_its_defaults(tmp_path, seed):
+    # The Box default of the trust region (delta 1.0). Measured at 20,000 steps, seeds 0-2:
+    # -151, -151, -156 on this machine's AVX-512 kernels, -519, -301, -151 on its AVX2 ones
+    # (the survey's delta 0.1: -966 on seed 0); random play scores about -1,200. The climb
+    # falls between 12,000 and 20,000 steps and moves with the floating-point path, so the
+    # test gives it 30,000 (both seeds pass on both paths) and asserts the bar, -400.
+    spec = prepare_run("trace", "Pendulum-v1", 30_000, seed, out=tmp_path / "run",
                        eval_every=10_000, eval_episodes=10, progress=False, tensorboard=False)
     result = train(spec)
     returns = [m["return_mean"] for m in result.metrics]

@@ -22,7 +22,7 @@ trust region). The pieces, top to bottom:
    with the reward and cost advantages combined as (A_r − λ A_c) / (1 + λ).
 4. **Trust region** as in ACER (Wang et al. 2017): the gradient g with respect to the policy's
    distribution statistics φ (logits, or mean and log std) is projected per sample so that the
-   linearised KL to a Polyak-averaged policy (rate ``tau``) stays within δ (0.1, the survey's):
+   linearised KL to a Polyak-averaged policy (rate ``tau``) stays within δ (``delta``):
    z = g − max(0, (kᵀg − δ) / ‖k‖²) k,  k = ∇_φ KL(π_avg ‖ π_φ); z is then back-propagated.
 5. **Constraint.** The cost critic learns ``cost_signal`` as in Safeguard: the per-step danger
    cost by default, or the increment of the episode's violation indicator (whose cost process
@@ -38,7 +38,9 @@ trust region). The pieces, top to bottom:
    and fresh segments meet the networks on one scale.
 
 Defaults are the survey's: actor lr 1e-3, critic lr 1e-2, two hidden ReLU layers (64 units),
-replay 10,000, δ 0.1, γ 0.99, ε 0.05; ACER's replay ratio 4 and averaging rate 0.01.
+replay 10,000, δ 0.1, γ 0.99, ε 0.05; ACER's replay ratio 4 and averaging rate 0.01. For Box
+actions δ defaults to 1.0 instead: at the survey's 0.1 the trust region held a Gaussian policy
+back (Pendulum-v1, 20,000 steps: −966 at δ 0.1, about −150 at δ 1.0; docs/agents.md).
 """
 
 from __future__ import annotations
@@ -60,6 +62,9 @@ from safedrl.networks import mlp, polyak_update
 from safedrl.normalization import Normalizer, check_normalization
 from safedrl.safety import DEFAULT_COST_LIMIT, Constraint, ViolationIndicator, take_measured_cost
 
+DISCRETE_DELTA = 0.1  # the survey's trust region
+BOX_DELTA = 1.0  # measured on Pendulum-v1 (the module's docstring)
+
 
 @dataclass(frozen=True)
 class TRACEConfig:
@@ -77,7 +82,9 @@ class TRACEConfig:
     replay_start: int = 1_000  # transitions stored before replay starts
     rho_bar: float = 1.0
     c_bar: float = 1.0
-    delta: float = 0.1  # trust region on the linearised KL to the average policy
+    # Trust region on the linearised KL to the average policy; None: DISCRETE_DELTA for
+    # discrete actions, BOX_DELTA for Box actions (the module's docstring).
+    delta: float | None = None
     tau: float = 0.01  # averaging rate of the average policy
     ent_coef: float = 0.01
     vf_coef: float = 0.5
@@ -112,7 +119,7 @@ class TRACEConfig:
         check(self.batch_segments > 0, "batch_segments must be positive")
         check(self.replay_start >= 0, "replay_start must be >= 0")
         check(self.rho_bar > 0 and self.c_bar > 0, "rho_bar and c_bar must be positive")
-        check(self.delta > 0, f"delta must be positive, got {self.delta}")
+        check(self.delta is None or self.delta > 0, f"delta must be positive, got {self.delta}")
         check(0.0 < self.tau <= 1.0, f"tau must lie in (0, 1], got {self.tau}")
         check(self.ent_coef >= 0 and self.vf_coef >= 0, "coefficients must be >= 0")
         check(self.max_grad_norm >= 0, "max_grad_norm must be >= 0")
@@ -273,6 +280,9 @@ class TRACE(Agent):
             [{"params": self.policy.parameters(), "lr": cfg.lr},
              {"params": self.critic.parameters(), "lr": cfg.critic_lr}], fused=True)
         discrete = self.policy.discrete
+        # The trust region the config asks for, or the action space's default.
+        self.delta = cfg.delta if cfg.delta is not None else (
+            DISCRETE_DELTA if discrete else BOX_DELTA)
         action_shape = () if discrete else tuple(action_space.shape)
         action_dtype = np.int64 if discrete else np.float32
         self.replay = _SegmentReplay(max(1, cfg.buffer_size // cfg.n_steps), cfg.n_steps,
@@ -443,7 +453,7 @@ class TRACE(Agent):
         kl = kl if self.policy.discrete else kl.sum(-1)
         k = torch.autograd.grad(kl.sum(), live)
         g_flat, k_flat = torch.cat(g, -1), torch.cat(k, -1)
-        z = project_trust_region(g_flat, k_flat, cfg.delta)
+        z = project_trust_region(g_flat, k_flat, self.delta)
         z_parts = torch.split(z, [s.shape[-1] for s in stats], dim=-1)
 
         value_loss = ((values[..., 0] - v_r) ** 2).mean()
@@ -460,7 +470,7 @@ class TRACE(Agent):
         polyak_update(self.average_policy, self.policy, cfg.tau)
         self.updates += 1
         with torch.no_grad():
-            projected = float(((k_flat * g_flat).sum(-1) > cfg.delta).float().mean())
+            projected = float(((k_flat * g_flat).sum(-1) > self.delta).float().mean())
             return {"policy_loss": float(-objective.mean()), "value_loss": float(value_loss),
                     "cost_value_loss": float(cost_value_loss), "entropy": float(entropy.mean()),
                     "kl_to_average": float(kl.mean()), "projected_fraction": projected,
