@@ -208,31 +208,32 @@ def check_out_folder(path: str | Path, what: str = "run folder", flag: str = "--
                          f"folder ({exc.strerror}); choose another {flag}") from None
 
 
-def _vehicle_rewards_problem(config: Any, probe: gym.Env) -> str | None:
-    """Why ``vehicle_rewards=true`` cannot learn on this env: one probe step must give
-    ``info["vehicle_rewards"]`` with a number per policy block."""
-    if not getattr(config, "vehicle_rewards", False):
+def _learned_info_problem(agent: str, config: Any, probe: gym.Env) -> str | None:
+    """Why the agent cannot learn on this env: one probe step must give every info field
+    that ``Agent.learned_info`` names, in its shape."""
+    wanted = AGENTS[agent].learned_info(config)
+    if not wanted:
         return None
     probe.reset(seed=0)
     info = probe.step(probe.action_space.sample())[-1]
-    shares = info.get("vehicle_rewards")
-    blocks = int(config.policy_blocks)
-    if shares is None or np.shape(shares) != (blocks,):
-        return (f"vehicle_rewards=true needs an env whose step info gives 'vehicle_rewards', "
-                f"one reward per vehicle ({blocks}, as policy_blocks); this env's gives "
-                + ("none" if shares is None else f"shape {np.shape(shares)}"))
+    for key, shape in wanted.items():
+        if key not in info or np.shape(info[key]) != shape:
+            return (f"{agent} with this config needs an env whose step info gives {key!r} "
+                    f"of shape {shape}; this env's gives "
+                    + ("none" if key not in info else f"shape {np.shape(info[key])}"))
     return None
 
 
-def _learned_info(agent: Agent, info: dict[str, Any], env: str) -> dict[str, Any]:
-    """The info fields ``agent`` learns from (its ``info_keys``), for observe()."""
-    if not agent.info_keys:
+def _learned_info(keys: tuple[str, ...], info: dict[str, Any], agent: str,
+                  env: str) -> dict[str, Any]:
+    """The info fields the agent learns from (``keys``), for observe()."""
+    if not keys:
         return {}
-    missing = [k for k in agent.info_keys if k not in info]
+    missing = [k for k in keys if k not in info]
     if missing:
-        raise UsageError(f"{agent.name} learns from info[{missing[0]!r}], which a step of "
-                         f"{env} did not give")
-    return {k: info[k] for k in agent.info_keys}
+        raise UsageError(f"{agent} learns from info[{missing[0]!r}], which a step of {env} "
+                         "did not give")
+    return {k: info[k] for k in keys}
 
 
 def _unique_run_dir(base: Path, seed: int) -> Path:
@@ -281,7 +282,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                    or blocks_problem(config, probe.observation_space, probe.action_space)
                    or size_problem(AGENTS[agent], config, probe.observation_space,
                                    probe.action_space))
-        problem = problem or _vehicle_rewards_problem(config, probe)
+        problem = problem or _learned_info_problem(agent, config, probe)
         env_id = probe.spec.id if probe.spec else env
         threshold = probe.spec.reward_threshold if probe.spec else None
         if shield and not problem:
@@ -542,6 +543,7 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
                       "(the end of its last evaluation's vector step before the stop)",
                       file=sys.stderr)
                 _set_global_rng_state(resumed["rng"])  # last: the set-up above draws none
+            learned_keys = tuple(type(agent).learned_info(agent.config))  # once, not per step
             while step < spec.steps:
                 actions = [agent.act(obs[i], explore=True, env=i) for i in range(spec.envs)]
                 next_obs, rewards, terminated, truncated, infos = env.step(np.asarray(actions))
@@ -558,7 +560,8 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
                     executed = tr.info.get("executed_action", actions[i])
                     logs = agent.observe(obs[i], executed, tr.reward, float(tr.info["cost"]),
                                          tr.next_obs, tr.terminated, tr.truncated, env=i,
-                                         **_learned_info(agent, tr.info, spec.env))
+                                         **_learned_info(learned_keys, tr.info, agent.name,
+                                                         spec.env))
                     if "shield" in tr.info:
                         log_sums["shield_rate"] += tr.info["shield"]
                         log_counts["shield_rate"] += 1

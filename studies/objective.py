@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,18 @@ def constraints(trial: optuna.trial.FrozenTrial) -> list[float]:
 def is_safe_trial(trial: optuna.trial.FrozenTrial) -> bool:
     """Every constraint (its bound − its limit) satisfied."""
     return all(c <= 0 for c in constraints(trial))
+
+
+def best_safe(trials: Iterable[optuna.trial.FrozenTrial],
+              direction: optuna.study.StudyDirection = optuna.study.StudyDirection.MAXIMIZE,
+              ) -> optuna.trial.FrozenTrial | None:
+    """The safe trial (:func:`is_safe_trial`) of the best value among ``trials`` (complete
+    ones, of one objective), or None when none is safe."""
+    safe = [t for t in trials if t.value is not None and is_safe_trial(t)]
+    if not safe:
+        return None
+    pick = max if direction == optuna.study.StudyDirection.MAXIMIZE else min
+    return pick(safe, key=lambda t: t.value)
 
 
 def skipped(trial: optuna.trial.FrozenTrial) -> bool:

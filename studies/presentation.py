@@ -32,7 +32,7 @@ from studies.judging import (
     safe_when,
     study_constraints,
 )
-from studies.objective import VERDICT_ATTR, is_safe_trial, skipped
+from studies.objective import VERDICT_ATTR, best_safe, skipped
 from studies.storage import mask_url
 
 DONE = (TrialState.COMPLETE, TrialState.PRUNED)  # finished: a resume does not run it again
@@ -90,9 +90,8 @@ def trial_rows(study: optuna.Study) -> list[dict[str, Any]]:
 
 
 def best_safe_trial(study: optuna.Study) -> FrozenTrial | None:
-    safe = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-            if is_safe_trial(t)]
-    return max(safe, key=lambda t: t.value) if safe else None
+    return best_safe(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)),
+                     study.directions[0])
 
 
 def _best(t: FrozenTrial) -> str:

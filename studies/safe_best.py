@@ -17,10 +17,9 @@ from collections.abc import Callable, Iterable
 from typing import Any
 
 from optuna.storages import BaseStorage
-from optuna.study import StudyDirection
 from optuna.trial import TrialState
 
-from studies.objective import is_safe_trial
+from studies.objective import best_safe, is_safe_trial
 
 STUDY_DETAIL = re.compile(r"^/api/studies/(\d+)/?$")
 
@@ -29,14 +28,10 @@ WSGIApp = Callable[[dict[str, Any], Callable[..., Any]], Iterable[bytes]]
 
 def best_safe_number(storage: BaseStorage, study_id: int) -> int | None:
     """The number of the best complete safe trial of a one-objective study, or None."""
-    direction = storage.get_study_directions(study_id)[0]
-    safe = [t for t in storage.get_all_trials(study_id, deepcopy=False,
-                                              states=(TrialState.COMPLETE,))
-            if t.value is not None and is_safe_trial(t)]
-    if not safe:
-        return None
-    pick = max if direction == StudyDirection.MAXIMIZE else min
-    return pick(safe, key=lambda t: t.value).number
+    best = best_safe(storage.get_all_trials(study_id, deepcopy=False,
+                                            states=(TrialState.COMPLETE,)),
+                     storage.get_study_directions(study_id)[0])
+    return None if best is None else best.number
 
 
 class SafeBestTrials:
@@ -78,13 +73,10 @@ class SafeBestTrials:
         number = best_safe_number(self.storage, study_id)
         if number is None:
             return []
-        for trials in (detail.get("trials", []), None):
-            if trials is None:
-                trials = self._all_trials(environ)
-            for t in trials:
-                if t.get("number") == number:
-                    return [t]
-        return []
+        found = [t for t in detail.get("trials", []) if t.get("number") == number]
+        if not found:  # an incremental poll: ask for every trial
+            found = [t for t in self._all_trials(environ) if t.get("number") == number]
+        return found[:1]
 
     def __call__(self, environ: dict[str, Any], start_response: Callable[..., Any]
                  ) -> Iterable[bytes]:

@@ -7,17 +7,17 @@ without the trials table.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import optuna
 
+from safedrl.style import fmt_number
 from studies.judging import Judgement
 
 
 def _number(value: float) -> str:
-    return "n/a" if value is None or not math.isfinite(value) else f"{value:.3f}"
+    return fmt_number(value, ".3f", missing="n/a", infinity="n/a")
 
 
 def certified_note(number: int, params: Mapping[str, Any], value: float,

@@ -137,27 +137,11 @@ def test_chromium_shows_the_safe_best_trial_and_the_trials_notes(in_tmp):
 
 @needs_chromium
 def test_chromium_shows_a_real_finished_study_with_curves_and_notes(in_tmp):
-    import textwrap
+    from test_studies import ONE_TRIAL
 
     from studies import load_study, run_study
 
-    (in_tmp / "tiny.toml").write_text(textwrap.dedent("""
-        [study]
-        agent = "ppo"
-        env = "cartpole"
-        steps = 256
-        seeds = 1
-        sampler = "grid"
-        eval_episodes = 1
-        certify_episodes = 3
-
-        [fixed]
-        n_steps = 128
-        batch_size = 64
-
-        [space.lr]
-        values = [1e-3]
-        """))
+    (in_tmp / "tiny.toml").write_text(ONE_TRIAL)
     run_study(load_study(in_tmp / "tiny.toml"), "sqlite:///safedrl-studies.db", progress=False)
     with _dashboard("sqlite:///safedrl-studies.db") as base:
         analytics = _page_text(f"{base}/dashboard/studies/1", in_tmp / "profile")

@@ -33,6 +33,10 @@ values = [1e-3, 3e-4]
 values = [0.1, 0.2]
 """
 
+# The same with one trial (one learning rate, no clip range).
+ONE_TRIAL = (TINY.replace("[space.clip_range]\nvalues = [0.1, 0.2]\n", "")
+             .replace("values = [1e-3, 3e-4]", "values = [1e-3]"))
+
 
 def _write(tmp_path, text, name="tiny.toml"):
     path = tmp_path / name
@@ -64,8 +68,7 @@ def test_a_trial_is_certified_in_its_run_folder_and_report_reads_it(in_tmp):
     from studies import trial_rows
     from studies.objective import CERTIFY_SEED
 
-    path = _write(in_tmp, TINY.replace("[space.clip_range]\nvalues = [0.1, 0.2]\n", "")
-                  .replace("values = [1e-3, 3e-4]", "values = [1e-3]"))
+    path = _write(in_tmp, ONE_TRIAL)
     study = run_study(load_study(path), "sqlite:///s.db", progress=False)
     (trial,) = study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))
     run_dir = Path(trial.user_attrs["run_dirs"][0])
@@ -179,8 +182,7 @@ def test_rerun_with_another_budget_is_refused(in_tmp):
 
 
 def test_rerun_with_other_env_options_is_refused(in_tmp):
-    body = TINY.replace("[space.clip_range]\nvalues = [0.1, 0.2]\n", "") \
-        .replace("values = [1e-3, 3e-4]", "values = [1e-3]")
+    body = ONE_TRIAL
     path = _write(in_tmp, body + "\n[env]\ndanger_x = 1.5\n")
     run_study(load_study(path), "sqlite:///s.db", progress=False)
     path.write_text(path.read_text().replace("danger_x = 1.5", "danger_x = 1.6"))
@@ -192,8 +194,7 @@ def test_rerun_with_other_env_options_is_refused(in_tmp):
 
 
 def test_another_storage_in_the_same_folder_gets_its_own_run_folders(in_tmp):
-    path = _write(in_tmp, TINY.replace("[space.clip_range]\nvalues = [0.1, 0.2]\n", "")
-                  .replace("values = [1e-3, 3e-4]", "values = [1e-3]"))
+    path = _write(in_tmp, ONE_TRIAL)
     first = run_study(load_study(path), "sqlite:///a.db", progress=False)
     second = run_study(load_study(path), "sqlite:///b.db", progress=False)
     dirs = [s.trials[0].user_attrs["run_dirs"][0] for s in (first, second)]
@@ -202,8 +203,7 @@ def test_another_storage_in_the_same_folder_gets_its_own_run_folders(in_tmp):
 
 
 def test_every_worker_of_a_study_keeps_one_heartbeat(in_tmp):
-    path = _write(in_tmp, TINY.replace("[space.clip_range]\nvalues = [0.1, 0.2]\n", "")
-                  .replace("values = [1e-3, 3e-4]", "values = [1e-3]"))
+    path = _write(in_tmp, ONE_TRIAL)
     run_study(load_study(path), "sqlite:///s.db", progress=False, heartbeat_s=60)
     with pytest.raises(UsageError, match="runs with --heartbeat 60"):
         run_study(load_study(path), "sqlite:///s.db", progress=False, heartbeat_s=5)

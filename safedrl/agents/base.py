@@ -68,10 +68,13 @@ class Agent(ABC):
 
     num_envs: int = 1
 
-    # Fields of each step's info that the agent learns from: the training loop passes them to
-    # observe() as keyword arguments (TD3's per-vehicle rewards); an env without them is a
-    # usage error.
-    info_keys: tuple[str, ...] = ()
+    @classmethod
+    def learned_info(cls, config: Any) -> dict[str, tuple[int, ...]]:
+        """The fields of each step's info that the agent learns from with ``config``, with
+        their shapes (TD3's per-vehicle rewards): the training loop passes them to observe()
+        as keyword arguments, and ``prepare_run`` checks on one probe step that the env gives
+        them. None by default."""
+        return {}
 
     # The action spaces the agent acts in; an agent with narrower needs (DQN, TD3) checks
     # them first in its own unsupported, with its own advice.

@@ -239,7 +239,6 @@ class TD3(Agent):
         extra = {"vehicle_rewards": (blocks,)} if cfg.vehicle_rewards else None
         self.buffer = ReplayBuffer(cfg.buffer_size, observation_space.shape, (act_dim,),
                                    extra=extra)
-        self.info_keys = ("vehicle_rewards",) if cfg.vehicle_rewards else ()
         # Target-policy noise has its own generator, so the agent's seed alone fixes it.
         # (On a CUDA device the generator lives there: its stream differs from the CPU's.)
         self.generator = torch.Generator(device=dev).manual_seed(seed)
@@ -295,6 +294,11 @@ class TD3(Agent):
         return np.clip(unit, -1.0, 1.0)
 
     # -- learning -------------------------------------------------------------------------
+    @classmethod
+    def learned_info(cls, config: Any) -> dict[str, tuple[int, ...]]:
+        # One reward per vehicle, as many vehicles as policy blocks.
+        return {"vehicle_rewards": (config.policy_blocks,)} if config.vehicle_rewards else {}
+
     def observe(self, obs, action, reward, cost, next_obs, terminated, truncated, env=0,
                 **learned) -> dict[str, float]:
         cfg = self.config
