@@ -26,6 +26,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from safedrl.cores import usable_cores
 from safedrl.decider import Decider
 from safedrl.evaluation import EvalResult, evaluate
 from safedrl.seeding import seed_everything, single_thread_torch
@@ -64,6 +65,9 @@ def evaluate_in_processes(build: DeciderOnEnv, episodes: int, seed: int, process
     :func:`~safedrl.evaluation.evaluate`)."""
     if episodes <= 0:
         raise ValueError(f"episodes must be positive, got {episodes}")
+    # More processes than cores buy nothing and each holds its own torch (hundreds of MB): a
+    # 64-env run's certification would otherwise start 64.
+    processes = min(processes, usable_cores())
     if processes <= 1 or episodes == 1:
         decider, env = build()
         try:

@@ -10,6 +10,9 @@
     vector = "auto"        # envs in this process (sync) or a subprocess each (async)
     sampler = "grid"       # grid, tpe or random
     pruner = "none"        # none, median or hyperband (on the periodic evaluation returns)
+    prune_unsafe = false   # end a trial once a certified seed makes it unsafe for certain
+    objectives = ["return"]  # or ["return", "violation_bound"]: the ε frontier (multi-objective)
+    controllers = []       # controllers drawn on the report's frontier figure ("rule", "mpc")
     trials = 0             # tpe and random only (required there); the grid runs every point
     epsilon = 0.05         # safety level of the constraint
     eval_episodes = 10     # episodes of each periodic evaluation during training
@@ -35,6 +38,8 @@ from __future__ import annotations
 
 import math
 import tomllib
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,10 +58,14 @@ from safedrl.training import (
     check_epsilon,
 )
 
-SAMPLERS = ("grid", "tpe", "random")
+SAMPLERS = ("grid", "tpe", "random", "nsga2")
+# What a study maximises: the mean certified return alone (safety is Optuna's constraint), or
+# return and the violation bound together (Optuna's multi-objective mode: the ε frontier).
+OBJECTIVES = (("return",), ("return", "violation_bound"))
 PRUNERS = ("none", "median", "hyperband")
 
 STUDY_KEYS = {"agent", "env", "steps", "seeds", "envs", "vector", "device", "sampler", "pruner",
+              "prune_unsafe", "objectives", "controllers",
               "trials", "epsilon", "imports",
               "eval_episodes", "eval_every", "certify_episodes", "description"}
 
@@ -84,6 +93,9 @@ class StudyDef:
     vector: str = "auto"  # how a run's envs step: auto, sync or async (safedrl.vector)
     sampler: str = "grid"
     pruner: str = "none"
+    prune_unsafe: bool = False  # end a trial at the first certified seed past the limit
+    objectives: tuple[str, ...] = ("return",)  # one of OBJECTIVES
+    controllers: tuple[str, ...] = ()  # drawn on the frontier figure (studies.frontier)
     trials: int = 0
     epsilon: float = 0.05
     eval_episodes: int = 10
@@ -94,6 +106,11 @@ class StudyDef:
     space: tuple[Param, ...] = ()
     env_options: dict[str, Any] = field(default_factory=dict)  # the [env] table, typed
     imports: tuple[str, ...] = ()  # modules imported to register the env
+
+    @property
+    def frontier(self) -> bool:
+        """Return and violation bound are both objectives (Optuna's multi-objective mode)."""
+        return len(self.objectives) > 1
 
     @property
     def grid(self) -> dict[str, list[Any]]:
@@ -219,6 +236,24 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
     pruner = study.get("pruner", "none")
     if pruner not in PRUNERS:
         raise _fail(path, f"pruner {pruner!r} unknown; allowed: {', '.join(PRUNERS)}")
+    prune_unsafe = study.get("prune_unsafe", False)
+    if not isinstance(prune_unsafe, bool):
+        raise _fail(path, f"[study] prune_unsafe must be true or false, got {prune_unsafe!r}")
+    objectives = study.get("objectives", ["return"])
+    if not isinstance(objectives, list) or tuple(objectives) not in OBJECTIVES:
+        raise _fail(path, f"[study] objectives must be one of "
+                          f"{' or '.join(str(list(o)) for o in OBJECTIVES)}, got {objectives!r}")
+    if len(objectives) > 1 and (pruner != "none" or prune_unsafe):
+        raise _fail(path, "a study with two objectives cannot prune (Optuna reports no "
+                          "intermediate values for them, and an unsafe trial is a point of the "
+                          "frontier): set pruner = \"none\" and prune_unsafe = false")
+    if sampler == "nsga2" and len(objectives) < 2:
+        raise _fail(path, "sampler nsga2 is for two objectives (objectives = [\"return\", "
+                          "\"violation_bound\"]); use tpe or random for one")
+    controllers = study.get("controllers", [])
+    if not isinstance(controllers, list) or not all(isinstance(c, str) for c in controllers):
+        raise _fail(path, f"[study] controllers must be a list of controller names, got "
+                          f"{controllers!r}")
 
     fields = config_fields(AGENTS[agent].Config)
     fixed = _table(path, data, "fixed")
@@ -241,7 +276,9 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
                     envs=study.get("envs", 1), device=study.get("device", "cpu"),
                     vector=study.get("vector", "auto"),
                     sampler=sampler,
-                    pruner=pruner, eval_every=study.get("eval_every"),
+                    pruner=pruner, prune_unsafe=prune_unsafe, objectives=tuple(objectives),
+                    controllers=tuple(controllers),
+                    eval_every=study.get("eval_every"),
                     trials=study.get("trials", 0), epsilon=float(epsilon),
                     eval_episodes=study.get("eval_episodes", 10),
                     certify_episodes=study.get("certify_episodes", 100),
@@ -251,8 +288,24 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
                     imports=tuple(imports))
     from studies.checks import check_runnable
 
+    _check_controllers(path, defn)
     check_runnable(defn)
     return defn
+
+
+def _check_controllers(path: Path, defn: StudyDef) -> None:
+    """Each name of ``controllers`` is a controller of the study's env."""
+    if not defn.controllers:
+        return
+    from controllers import controller_class
+    from envs import resolve_env_id
+
+    env_id = resolve_env_id(defn.env, defn.imports)
+    for name in defn.controllers:
+        try:
+            controller_class(name, env_id)
+        except UsageError as exc:
+            raise _fail(path, f"[study] controllers: {exc}") from None
 
 
 def _env_options(path: Path, env: str, raw: dict[str, Any],
@@ -264,6 +317,15 @@ def _env_options(path: Path, env: str, raw: dict[str, Any],
         return EnvMaker(imports, raw).checked(env)
     except UsageError as exc:
         raise _fail(path, f"[env]: {exc}") from None
+
+
+def _number_kind(tp: Any) -> Any:
+    """int or float for a number field, an optional one (``float | None``: TRACE's delta)
+    included; else the annotation itself."""
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    if typing.get_origin(tp) in (typing.Union, types.UnionType) and len(args) == 1:
+        return args[0]
+    return tp
 
 
 def _param(path: Path, agent: str, fields: dict[str, Any], sampler: str, name: str,
@@ -299,7 +361,7 @@ def _param(path: Path, agent: str, fields: dict[str, Any], sampler: str, name: s
                           "log")
     if sampler == "grid":
         raise _fail(path, f"{where} is a range; the grid sampler needs values")
-    kind = fields[name]
+    kind = _number_kind(fields[name])
     if kind not in (int, float):
         raise _fail(path, f"{where} is a range, but {name} is not a number field: give values "
                           "= [...]")

@@ -46,9 +46,10 @@ def _read_diagnostics(path: Path) -> dict[str, list[tuple[int, float]]]:
     return series
 
 
-def trial_curves(trial: optuna.trial.FrozenTrial) -> dict[str, tuple[list[float], list[float]]]:
-    """Mean-over-seeds curves of one trial: return, cost, and its actor and critic losses, at
-    the steps every seed reached (a pruned seed ends early)."""
+def trial_curves(trial: optuna.trial.FrozenTrial
+                 ) -> dict[str, tuple[list[float], list[float], list[float], list[float]]]:
+    """Over-seeds curves of one trial, (steps, mean, min, max): return, cost, and its actor and
+    critic losses, at the steps every seed reached (a pruned seed ends early)."""
     per_seed: dict[str, list[list[dict[str, float]]]] = defaultdict(list)
     for run in trial.user_attrs.get("run_dirs", []):
         run_dir = Path(run)
@@ -63,7 +64,7 @@ def trial_curves(trial: optuna.trial.FrozenTrial) -> dict[str, tuple[list[float]
                 if key in diag:
                     per_seed[panel].append([{"step": step, "value": v} for step, v in diag[key]])
                     break
-    return {name: seed_band(curves, "value")[:2] for name, curves in per_seed.items()}
+    return {name: seed_band(curves, "value") for name, curves in per_seed.items()}
 
 
 def _label(trial: optuna.trial.FrozenTrial, swept: list[str]) -> str:
@@ -90,13 +91,19 @@ def plot_curves(study: optuna.Study, path: Path, title: str) -> int:
         label = _label(t, swept) + ("" if t.state == TrialState.COMPLETE else
                                     f" ({t.user_attrs.get('failure', 'pruned')[:20]})")
         for name, ax in panels.items():
-            steps, values = curves.get(name, ([], []))
+            steps, values, low, high = curves.get(name, ([], [], [], []))
             if steps:
                 ax.plot(steps, values, style, color=f"C{i % 10}", marker="o", ms=2.5,
                         label=label)
+                if len(t.user_attrs.get("run_dirs", [])) > 1:  # the seeds' min to max
+                    ax.fill_between(steps, low, high, color=f"C{i % 10}", alpha=0.15, lw=0)
         drawn += bool(curves.get("return", ([], []))[0])
     ylabels = {"return": "mean evaluation return", "cost": "mean evaluation cost / episode",
                "actor loss": "actor loss", "critic loss": "critic loss"}
+    critic = panels["critic loss"]
+    ys = [y for line in critic.lines for y in line.get_ydata()]
+    if ys and min(ys) > 0 and max(ys) > 100 * min(ys):  # a first loss that dwarfs the rest
+        critic.set_yscale("log")
     for name, ax in panels.items():
         ax.set_title(name)
         ax.set_ylabel(ylabels[name])
@@ -115,7 +122,7 @@ def plot_curves(study: optuna.Study, path: Path, title: str) -> int:
     if lines:  # the trials are named in the return panel's legend
         panels["cost"].legend(handles=lines, fontsize=8, loc="best")
     for ax in axes[1]:
-        ax.set_xlabel("env steps (mean over a trial's seeds)")
+        ax.set_xlabel("env steps (mean over a trial's seeds; band: their min to max)")
     axes[0, 0].legend(fontsize=8, loc="best")
     epsilon = study.user_attrs.get("budget", {}).get("epsilon")
     judged = sorted({judged_label(t.user_attrs, epsilon) for t in complete})
@@ -240,6 +247,14 @@ def write_report(study: optuna.Study, defn: StudyDef, runs_root: str | Path = "r
                  out: str | Path | None = None) -> list[Path]:
     """``study --report``: the trials table and every figure the trials allow, into ``out``
     (default: :func:`studies.objective.report_folder`); returns the files written."""
+    from studies.confirmation import write_confirmation
+    from studies.frontier import plot_frontier
+
     folder = report_folder(defn, runs_root, out)
-    return (write_trials_table(study, folder)
-            + write_figures(study, folder, rule_reference(defn)))
+    confirmed = write_confirmation(study, defn, folder)
+    files = (write_trials_table(study, folder, {n: c.record() for n, c in confirmed.items()})
+             + ([folder / "confirmation.md"] if confirmed else [])
+             + write_figures(study, folder, rule_reference(defn)))
+    if plot_frontier(study, defn, folder / "frontier.png"):
+        files.append(folder / "frontier.png")
+    return files

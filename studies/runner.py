@@ -15,10 +15,11 @@ from typing import Any
 
 import optuna
 
+from safedrl.cores import usable_cores
 from safedrl.errors import UsageError
 from safedrl.training import check_workers
 from studies.definition import StudyDef, find_study, load_study, study_name
-from studies.objective import study_pruner, study_sampler
+from studies.objective import seeds_at_once, study_pruner, study_sampler
 from studies.presentation import write_study_note
 from studies.storage import (
     DEFAULT_HEARTBEAT_S,
@@ -37,7 +38,17 @@ from studies.workers import (
     work,
 )
 
-__all__ = ["StudyOutcome", "prepare_study", "run_study", "study_outcome"]
+__all__ = ["StudyOutcome", "default_parallelism", "prepare_study", "run_study", "study_outcome",
+           "usable_cores"]
+
+
+def default_parallelism(defn: StudyDef) -> tuple[int, int]:
+    """(workers, seeds at once per trial) when ``--workers`` is not given: the usable cores
+    spent first on a trial's seeds (:func:`studies.objective.seeds_at_once`: one trial's seeds
+    finish together, and the cores stay busy to the last trial), then on trials."""
+    cores = usable_cores()
+    seeds = seeds_at_once(defn, cores)
+    return max(1, min(cores // seeds, defn.n_trials or 1)), seeds
 
 
 def prepare_study(name: str, overrides: dict[str, Any] | None = None,
@@ -57,15 +68,22 @@ def prepare_study(name: str, overrides: dict[str, Any] | None = None,
 
 def run_study(defn: StudyDef, storage: str = DEFAULT_STORAGE,
               runs_root: str | Path = "runs/studies", progress: bool = True,
-              workers: int = 1, heartbeat_s: float = DEFAULT_HEARTBEAT_S) -> optuna.Study:
+              workers: int = 1, heartbeat_s: float = DEFAULT_HEARTBEAT_S,
+              seed_workers: int = 1) -> optuna.Study:
     """Create or resume the study, queue its missing trials and run them with ``workers``
-    processes (1: in this process)."""
+    processes (1: in this process, each trial's seeds ``seed_workers`` at a time:
+    :func:`studies.objective.seeds_at_once`)."""
     check_workers(workers)
     quiet_optuna()
     opened = open_storage(storage, heartbeat_s)
     name = study_name(defn)
+    directions = ["maximize", "minimize"] if defn.frontier else ["maximize"]
     study = optuna.create_study(study_name=name, storage=opened, pruner=study_pruner(defn),
-                                direction="maximize", load_if_exists=True)
+                                directions=directions, load_if_exists=True)
+    if [d.name.lower() for d in study.directions] != directions:
+        raise UsageError(f"study {name!r} in this storage has {len(study.directions)} "
+                         f"objective(s), this definition {len(directions)}; give another "
+                         "--storage")
     # Under the lock, two commands starting at once queue the missing trials only once.
     with study_lock(opened, storage, name):
         _check_budget(study, defn, name)
@@ -76,9 +94,10 @@ def run_study(defn: StudyDef, storage: str = DEFAULT_STORAGE,
     study.sampler = study_sampler(defn, sampler_seed(study, None))
     heartbeat = isinstance(opened, optuna.storages.RDBStorage)
     if workers == 1:
-        work(study, defn, Path(runs_root), progress, artifact_dir(storage), heartbeat)
+        work(study, defn, Path(runs_root), progress and seed_workers <= 1,
+             artifact_dir(storage), heartbeat, seed_workers=seed_workers)
     else:
-        run_workers(defn, storage, runs_root, heartbeat_s, workers)
+        run_workers(defn, storage, runs_root, heartbeat_s, workers, seed_workers)
     write_study_note(study, defn)
     return study
 

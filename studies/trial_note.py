@@ -42,15 +42,18 @@ def certified_note(number: int, params: Mapping[str, Any], value: float,
     ]) + "\n"
 
 
-def uncertified_note(number: int, params: Mapping[str, Any], reason: str) -> str:
-    """The note of a trial that ended before its certification (pruned or diverged)."""
+def uncertified_note(number: int, params: Mapping[str, Any], reason: str,
+                     verdict: str = "not certified") -> str:
+    """The note of a trial that ended before its certification (pruned or diverged), or before
+    all its seeds were certified (``verdict`` Unsafe: pruned as unsafe)."""
+    ended = "ended before its certification" if verdict == "not certified" else "ended early"
     return "\n".join([
-        f"## Trial {number}: not certified",
+        f"## Trial {number}: {verdict}",
         "",
-        f"- ended before its certification: {reason}",
+        f"- {ended}: {reason}",
         f"- parameters: {dict(params)}",
         "",
-        "It has no verdict and is never this study's best.",
+        "It is never this study's best.",
     ]) + "\n"
 
 
@@ -61,4 +64,21 @@ def save_trial_note(trial: optuna.Trial, body: str) -> None:
     save_note(trial, body)
 
 
-__all__ = ["certified_note", "save_trial_note", "uncertified_note"]
+# Between the objective's note and the confirmation's section (which starts with its heading).
+CONFIRMATION_MARK = "\n---\n\n"
+
+
+def set_confirmation_section(study: optuna.Study, trial: optuna.trial.FrozenTrial,
+                             section: str) -> None:
+    """Replace (or add) the held-out confirmation's ``section`` at the end of a finished
+    trial's note, keeping what the objective wrote above it."""
+    from optuna_dashboard._note import get_note_from_system_attrs, save_note_with_version
+
+    storage, study_id = study._storage, study._study_id
+    note = get_note_from_system_attrs(storage.get_study_system_attrs(study_id), trial._trial_id)
+    body = str(note["body"]).split(CONFIRMATION_MARK)[0].rstrip("\n") + "\n"
+    save_note_with_version(storage, study_id, trial._trial_id, int(note["version"]) + 1,
+                           body + CONFIRMATION_MARK + section)
+
+
+__all__ = ["certified_note", "save_trial_note", "set_confirmation_section", "uncertified_note"]

@@ -137,17 +137,18 @@ def _states(study: optuna.Study) -> dict[TrialState, int]:
 
 
 def work(study: optuna.Study, defn: StudyDef, runs_root: Path, progress: bool,
-         artifacts: Path, heartbeat: bool, label: str = "") -> int:
-    """Take queued trials until none is queued or running; returns how many this one ran."""
+         artifacts: Path, heartbeat: bool, label: str = "", seed_workers: int = 1) -> int:
+    """Take queued trials until none is queued or running; returns how many this one ran.
+    ``seed_workers`` > 1: each trial's seeds train that many at a time in processes."""
     from optuna.storages import fail_stale_trials
 
     name = study.study_name
     # A stop that a finalizer swallowed is raised again at the trial's next evaluation.
     trial_objective = make_objective(defn, name, runs_root, progress, artifacts,
-                                     check_stop=_DEFERRED_STOP.check)
+                                     check_stop=_DEFERRED_STOP.check, seed_workers=seed_workers)
     disk_full: list[DiskFull] = []
 
-    def objective(trial: optuna.Trial) -> float:
+    def objective(trial: optuna.Trial) -> float | tuple[float, float]:
         # Optuna fails a trial on any exception and goes on; a full disk must stop the worker
         # instead, or every trial after it fails the same way.
         # Named before the held stop comes: the trial is this worker's from its first line.
@@ -281,7 +282,7 @@ def _log_trial(study: optuna.Study, label: str) -> None:
 
 
 def _worker_main(defn: StudyDef, url: str, runs_root: str, heartbeat_s: float,
-                 index: int, parent: int) -> None:
+                 index: int, parent: int, seed_workers: int = 1) -> None:
     label = f"[worker {index}] "
     _stop_once()
     _end_with(parent)
@@ -296,7 +297,8 @@ def _worker_main(defn: StudyDef, url: str, runs_root: str, heartbeat_s: float,
                                   pruner=study_pruner(defn))
         study.sampler = study_sampler(defn, sampler_seed(study, index))
         work(study, defn, Path(runs_root), False, artifact_dir(url),
-             isinstance(storage, optuna.storages.RDBStorage), label=label)
+             isinstance(storage, optuna.storages.RDBStorage), label=label,
+             seed_workers=seed_workers)
     except Stopped:
         sys.exit(130)
     except KeyboardInterrupt:
@@ -390,11 +392,12 @@ STOP_WAIT_S = 30.0  # for stopped workers to complete their run folders, before 
 
 
 def run_workers(defn: StudyDef, url: str, runs_root: str | Path, heartbeat_s: float,
-                 workers: int) -> None:
+                 workers: int, seed_workers: int = 1) -> None:
     # spawn, not fork: torch and PyBullet hold threads and state a fork would copy half-made.
     ctx = multiprocessing.get_context("spawn")
     procs = [ctx.Process(target=_worker_main,
-                         args=(defn, url, str(runs_root), heartbeat_s, i, os.getpid()),
+                         args=(defn, url, str(runs_root), heartbeat_s, i, os.getpid(),
+                               seed_workers),
                          name=f"study-worker-{i}") for i in range(workers)]
     stopping = False
 

@@ -27,8 +27,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--storage", help="Optuna storage URL (default sqlite:///safedrl-studies.db "
                    "in the working folder; any RDB URL such as postgresql://…, shared by the "
                    "workers of several machines; or a journal file *.log)")
-    s.add_argument("--workers", type=count, default=1,
-                   help="worker processes on this machine, sharing the storage (default 1)")
+    s.add_argument("--workers", type=count,
+                   help="worker processes on this machine, sharing the storage (default: one "
+                   "per usable CPU core, at most one per trial)")
     s.add_argument("--heartbeat", type=float, default=60.0, metavar="SECONDS",
                    help="a running trial's heartbeat; a worker silent for 3 beats is taken "
                    "for dead and its trial is run again (RDB storages; default 60)")
@@ -38,6 +39,14 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="then write the trials table and the figures (curves per swept value, "
                    "importances, parallel coordinates) to DIR (default runs/studies/<study>/"
                    "report)")
+    s.add_argument("--prune-unsafe", action="store_true",
+                   help="end a trial as soon as one of its certified seeds is past the safety "
+                   "limit: its verdict is its worst seed's, so the seeds left cannot make it safe "
+                   "(the study file's prune_unsafe)")
+    s.add_argument("--confirm", type=count, metavar="K",
+                   help="then retrain the best K safe trials on fresh seeds (never used by the "
+                   "search), certify them on fresh episodes and show tuned against confirmed "
+                   "return and bound (stored in the study: the same command again resumes)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_study)
 
@@ -60,23 +69,51 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_study(args: argparse.Namespace) -> int:
+    from safedrl.errors import UsageError
     from safedrl.style import terminal
     from studies.definition import study_name
     from studies.presentation import best_safe_line, start_line, trials_table
-    from studies.runner import prepare_study, run_study, study_outcome
+    from studies.runner import (
+        default_parallelism,
+        prepare_study,
+        run_study,
+        study_outcome,
+        usable_cores,
+    )
 
+    if args.confirm is not None and args.confirm < 1:
+        raise UsageError(f"--confirm must be a number of trials >= 1, got {args.confirm}")
     defn, url = prepare_study(args.name, {"agent": args.agent, "env": args.env,
                                           "steps": args.steps, "seeds": args.seeds,
                                           "envs": args.envs, "device": args.device,
-                                          "trials": args.trials},
-                              args.storage, args.heartbeat, args.workers)
-    print(start_line(defn, url, args.workers), file=sys.stderr)
+                                          "trials": args.trials,
+                                          "prune_unsafe": args.prune_unsafe or None},
+                              args.storage, args.heartbeat,
+                              1 if args.workers is None else args.workers)
+    # --workers W: W trials at once, their seeds one after another; by default the cores are
+    # spent first on a trial's seeds (studies.runner.default_parallelism).
+    workers, seed_workers = ((args.workers, 1) if args.workers is not None
+                             else default_parallelism(defn))
+    print(start_line(defn, url, workers, seed_workers), file=sys.stderr)
     start = time.perf_counter()
     study = run_study(defn, url, runs_root=args.runs, progress=not args.quiet,
-                      workers=args.workers, heartbeat_s=args.heartbeat)
+                      workers=workers, heartbeat_s=args.heartbeat, seed_workers=seed_workers)
+    confirmed = {}
+    if args.confirm:
+        from studies.confirmation import confirm_best, confirmation_markdown, stored_confirmations
+        from studies.presentation import write_study_note
+
+        confirmations = confirm_best(study, defn, args.confirm, args.runs,
+                                     workers=args.workers or usable_cores(),
+                                     progress=not args.quiet)
+        write_study_note(study, defn)
+        confirmed = {n: c.record() for n, c in stored_confirmations(study, defn).items()}
     wall = time.perf_counter() - start
-    terminal().print(trials_table(study, f"{study_name(defn)} ({wall:.0f} s this run)"))
+    terminal().print(trials_table(study, f"{study_name(defn)} ({wall:.0f} s this run)",
+                                  confirmed))
     print(best_safe_line(study, defn))
+    if args.confirm:
+        print(confirmation_markdown(confirmations, defn))
     if args.report is not None:
         from studies.figures import write_report
 

@@ -9,7 +9,11 @@ the caller chose (:mod:`safedrl.app` binds them), and controllers arrive already
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
+import os
+import signal
+import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -38,6 +42,9 @@ class TrainJob:
     seed: int  # episode i of the certification is reset with seed + i
     epsilon: float
     eval_envs: int = 1  # processes the certification's episodes are spread over
+    # Non-empty: a line per periodic evaluation to stderr, starting with this label (progress
+    # of a job trained in a worker process, where bars from several would interleave).
+    eval_lines: str = ""
 
 
 @dataclass(frozen=True)
@@ -78,6 +85,8 @@ def train_and_certify(job: TrainJob,
     written to ``certify.json`` in the run folder (``EvalResult.summary`` plus extras).
     ``on_eval`` is :func:`~safedrl.training.train`'s hook (a study's pruner stops a run there)."""
     start = time.perf_counter()
+    if on_eval is None and job.eval_lines:
+        on_eval = _eval_line_printer(job)
     run = train(job.spec, on_eval=on_eval)
     info: dict[str, Any] = {"status": run.status, "run_dir": str(job.spec.run_dir),
                             "train_steps": run.steps_done,
@@ -105,6 +114,17 @@ def train_and_certify(job: TrainJob,
     write_json(job.spec.run_dir / "certify.json", result.summary(job.epsilon))
     info["wall_s"] = time.perf_counter() - start
     return SeedOutcome(job.token, job.spec.seed, result, run.metrics, info)
+
+
+def _eval_line_printer(job: TrainJob) -> Callable[[dict[str, float]], str | None]:
+    start = time.perf_counter()
+
+    def line(row: dict[str, float]) -> None:
+        print(f"{job.eval_lines}step {int(row['step']):,}/{job.spec.steps:,}: return "
+              f"{row['return_mean']:.1f}, {int(row['violations'])}/{int(row['episodes'])} "
+              f"violating ({time.perf_counter() - start:.0f} s)", file=sys.stderr, flush=True)
+
+    return line
 
 
 def evaluate_fixed(token: str, decider: Decider, env: gym.Env, episodes: int, seed: int,
@@ -171,7 +191,13 @@ def run_training(jobs: Sequence[TrainJob], workers: int = 1,
                     if on_done is not None:
                         on_done(outcome, len(results), total)
         except KeyboardInterrupt:
-            # The workers got the same Ctrl-C and are completing their run folders: let them.
+            # A Ctrl-C at the terminal reached the workers too; a SIGTERM, or a stop sent to
+            # this process alone (a study worker asked to stop), did not: pass it on. Training
+            # heeds the first stop and only notes later ones, so a second cannot hurt; each
+            # worker completes its run folder, and we wait for that.
+            for proc in list(getattr(pool_, "_processes", {}).values()):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(proc.pid, signal.SIGINT)
             pool_.shutdown(wait=True, cancel_futures=True)
             raise
     outcomes = [results[i] for i in range(total)]
