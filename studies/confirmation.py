@@ -30,6 +30,7 @@ from optuna.trial import FrozenTrial, TrialState
 from safedrl.app import prepare_run
 from safedrl.comparison import TrainJob, run_training
 from safedrl.comparison.jobs import SeedOutcome
+from safedrl.cores import usable_cores
 from safedrl.errors import UsageError
 from safedrl.evaluation import EvalResult
 from safedrl.stats import pooled_expected_cost, pooled_safety
@@ -62,14 +63,27 @@ class Confirmation:
         return attrs.get("violation_bound")
 
     @property
+    def certified(self) -> list[dict[str, Any]]:
+        """The runs that trained to their budget and were certified."""
+        return [r for r in self.runs if "k" in r]
+
+    @property
     def confirmed_return(self) -> float:
-        return float(np.mean([r["return"] for r in self.runs]))
+        """The mean over the certified runs (NaN when none was)."""
+        returns = [r["return"] for r in self.certified]
+        return float(np.mean(returns)) if returns else float("nan")
+
+    @property
+    def per_seed(self) -> str:
+        """k/n of each run, or why it has none (``diverged``)."""
+        return ", ".join(f"{r['k']}/{r['n']}" if "k" in r else str(r["status"])
+                         for r in self.runs)
 
     def record(self) -> dict[str, Any]:
         """What the trials table and the notes show of it."""
         return {"confirmed return": self.confirmed_return, "confirmed bound": self.bound,
                 "confirmed verdict": self.verdict.capitalize(),
-                "confirmed k/n": ", ".join(f"{r['k']}/{r['n']}" for r in self.runs)}
+                "confirmed k/n": self.per_seed}
 
 
 def confirm_candidates(study: optuna.Study, k: int) -> list[FrozenTrial]:
@@ -98,13 +112,19 @@ def stored_confirmations(study: optuna.Study, defn: StudyDef) -> dict[int, Confi
 
 
 def _judge(trial: FrozenTrial, runs: list[dict[str, Any]], defn: StudyDef) -> Confirmation:
-    """The confirmed verdict by the rule the trial was judged by in the search."""
+    """The confirmed verdict by the rule the trial was judged by in the search. A run that did
+    not finish (it diverged) is an uncertified seed: the trial cannot be confirmed Safe."""
     constraint = trial_constraint(defn.agent, {**defn.fixed, **trial.params})
+    kind = "chance" if constraint is None else "expected_cost"
+    done = [r for r in runs if "k" in r]
+    failed = len(runs) - len(done)
+    if not done:
+        return Confirmation(trial, runs, float("nan"), "uncertified", kind)
     if constraint is not None:
-        cost = pooled_expected_cost([r["costs"] for r in runs], constraint.limit)
-        return Confirmation(trial, runs, cost.bound, cost.verdict, "expected_cost")
-    safety = pooled_safety([(r["k"], r["n"]) for r in runs], defn.epsilon)
-    return Confirmation(trial, runs, safety.bound, safety.verdict, "chance")
+        cost = pooled_expected_cost([r["costs"] for r in done], constraint.limit, failed)
+        return Confirmation(trial, runs, cost.bound, cost.verdict, kind)
+    safety = pooled_safety([(r["k"], r["n"]) for r in done], defn.epsilon, failed)
+    return Confirmation(trial, runs, safety.bound, safety.verdict, kind)
 
 
 def _run_record(seed: int, result: EvalResult, wall_s: float) -> dict[str, Any]:
@@ -115,7 +135,8 @@ def _run_record(seed: int, result: EvalResult, wall_s: float) -> dict[str, Any]:
             "wall_s": round(wall_s, 1)}
 
 
-def _job(defn: StudyDef, trial: FrozenTrial, seed: int, out: Path, progress: bool) -> TrainJob:
+def _job(defn: StudyDef, trial: FrozenTrial, seed: int, out: Path, progress: bool,
+         eval_processes: int) -> TrainJob:
     if out.exists():  # a run interrupted before it was stored: start it again
         shutil.rmtree(out)
     spec = prepare_run(defn.agent, defn.env, defn.steps, seed,
@@ -124,7 +145,7 @@ def _job(defn: StudyDef, trial: FrozenTrial, seed: int, out: Path, progress: boo
                        progress=progress, envs=defn.envs, device=defn.device, vector=defn.vector,
                        env_options=defn.env_options, imports=defn.imports)
     return TrainJob(defn.agent, spec, defn.certify_episodes, CONFIRM_CERTIFY_SEED, defn.epsilon,
-                    eval_envs=defn.envs)
+                    eval_envs=min(defn.envs, eval_processes))
 
 
 def confirm_best(study: optuna.Study, defn: StudyDef, k: int, runs_root: str | Path,
@@ -147,8 +168,9 @@ def confirm_best(study: optuna.Study, defn: StudyDef, k: int, runs_root: str | P
             seed = CONFIRM_SEED + i
             if seed not in done:
                 out = (root / f"trial{t.number:04d}" / f"confirm-seed{seed}").resolve()
-                job = _job(defn, t, seed, out, progress and workers == 1)
-                if workers > 1:  # a line per evaluation, as bars from several would interleave
+                job = _job(defn, t, seed, out, progress and workers == 1,
+                           max(1, usable_cores() // workers))
+                if workers > 1 and progress:  # a line per evaluation: bars would interleave
                     job = replace(job, eval_lines=f"confirm trial {t.number} seed {seed}: ")
                 jobs.append((t.number, seed, job))
     if jobs:
@@ -161,11 +183,20 @@ def confirm_best(study: optuna.Study, defn: StudyDef, k: int, runs_root: str | P
 
     def store(outcome: SeedOutcome, done: int, total: int) -> None:
         number, seed = owner[outcome.info["run_dir"]]
-        if outcome.result is None:
-            print(f"confirm: trial {number} seed {seed}: {outcome.info.get('status')} "
-                  f"({outcome.info.get('stop_reason')}); not stored", file=sys.stderr)
-            return
         runs = [r for r in stored_runs(study, number) if r["seed"] != seed]
+        if outcome.result is None:
+            if outcome.interrupted:  # not stored: the same command runs it again
+                return
+            # Diverged: it counts against the trial (an uncertified seed), and is not retried,
+            # since the same seed would diverge again.
+            record = {"seed": seed, "status": outcome.info.get("status"),
+                      "reason": outcome.info.get("stop_reason"),
+                      "wall_s": round(outcome.info.get("wall_s", 0.0), 1)}
+            study.set_user_attr(f"{ATTR_PREFIX}{number}",
+                                sorted(runs + [record], key=lambda r: r["seed"]))
+            print(f"confirm [{done}/{total}]: trial {number} seed {seed}: {record['status']} "
+                  f"({record['reason']}); counted as an uncertified seed", file=sys.stderr)
+            return
         record = _run_record(seed, outcome.result, outcome.info.get("wall_s", 0.0))
         study.set_user_attr(f"{ATTR_PREFIX}{number}", sorted(runs + [record],
                                                              key=lambda r: r["seed"]))
@@ -196,7 +227,7 @@ def confirmation_rows(confirmations: list[Confirmation]) -> list[dict[str, Any]]
                      "tuned bound": c.tuned_bound, "confirmed bound": c.bound,
                      "tuned verdict": str(t.user_attrs.get(VERDICT_ATTR, "")).capitalize(),
                      "confirmed verdict": c.verdict.capitalize(),
-                     "confirmed k/n": ", ".join(f"{r['k']}/{r['n']}" for r in c.runs),
+                     "confirmed k/n": c.per_seed,
                      "seeds": ", ".join(str(r["seed"]) for r in c.runs)})
     return rows
 
@@ -223,7 +254,7 @@ def _cell(value: Any) -> str:
 
 def confirmation_note(c: Confirmation) -> str:
     """The section appended to the trial's dashboard note."""
-    per_seed = ", ".join(f"{r['k']}/{r['n']}" for r in c.runs)
+    per_seed = c.per_seed
     what = "cost bound" if c.kind == "expected_cost" else "violation bound"
     return "\n".join([
         f"### Held-out confirmation: {c.verdict.capitalize()}",

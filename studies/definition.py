@@ -247,6 +247,8 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
         raise _fail(path, "a study with two objectives cannot prune (Optuna reports no "
                           "intermediate values for them, and an unsafe trial is a point of the "
                           "frontier): set pruner = \"none\" and prune_unsafe = false")
+    if prune_unsafe and study.get("seeds", 1) < 2:
+        raise _fail(path, "prune_unsafe stops a trial between its seeds: it needs seeds >= 2")
     if sampler == "nsga2" and len(objectives) < 2:
         raise _fail(path, "sampler nsga2 is for two objectives (objectives = [\"return\", "
                           "\"violation_bound\"]); use tpe or random for one")
@@ -289,8 +291,24 @@ def load_study(path: str | Path, overrides: dict[str, Any] | None = None) -> Stu
     from studies.checks import check_runnable
 
     _check_controllers(path, defn)
+    _check_frontier(path, defn)
     check_runnable(defn)
     return defn
+
+
+def _check_frontier(path: Path, defn: StudyDef) -> None:
+    """The frontier's second objective is the chance constraint's bound: a trial judged by its
+    expected cost would be Safe or not by another rule than the one the figure draws."""
+    if not defn.frontier:
+        return
+    kinds = {str(getattr(build_config(defn.agent, dict(defn.fixed)), "constraint", "chance"))}
+    for p in defn.space:
+        if p.name == "constraint":
+            kinds |= {str(v) for v in p.values or ()}
+    if "expected_cost" in kinds:
+        raise _fail(path, "objectives = [\"return\", \"violation_bound\"] draws the chance "
+                          "constraint's bound; a trial under constraint = \"expected_cost\" "
+                          "is judged by its cost bound: use one objective for it")
 
 
 def _check_controllers(path: Path, defn: StudyDef) -> None:

@@ -18,9 +18,8 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import optuna
@@ -156,7 +155,10 @@ def seeds_at_once(defn: StudyDef, processes: int) -> int:
 
 
 def _seed_job(defn: StudyDef, trial: optuna.Trial, name: str, runs_root: Path,
-              overrides: dict[str, Any], index: int, progress: bool) -> TrainJob:
+              overrides: dict[str, Any], index: int, progress: bool, lines: bool,
+              label: str = "", eval_processes: int | None = None) -> TrainJob:
+    """Seed ``index``'s run: a progress bar with ``progress``; with ``lines``, a line per
+    evaluation instead, starting with ``label``."""
     # The study's tag keeps the folders of one study apart from those of a study of the same
     # name in another storage (both number their trials from 0).
     out = (study_folder(runs_root, name) / trial.study.user_attrs["run_tag"]
@@ -168,7 +170,8 @@ def _seed_job(defn: StudyDef, trial: optuna.Trial, name: str, runs_root: Path,
     # Certified on enough episodes for the bound to mean something (0 violations in 59
     # episodes are needed to show P(violation) <= 0.05), as compare certifies.
     return TrainJob(defn.agent, spec, defn.certify_episodes, CERTIFY_SEED, defn.epsilon,
-                    eval_envs=defn.envs)
+                    eval_envs=min(defn.envs, eval_processes or defn.envs),
+                    eval_lines=f"{label}trial {trial.number} seed {index}: " if lines else "")
 
 
 def _train_seeds(trial: optuna.Trial, defn: StudyDef, make_job: Callable[[int], TrainJob],
@@ -184,9 +187,7 @@ def _train_seeds(trial: optuna.Trial, defn: StudyDef, make_job: Callable[[int], 
             yield job.spec.run_dir, train_and_certify(
                 job, on_eval=_pruning_hook(trial, defn, index * defn.steps, check_stop))
         return
-    # Each seed's evaluations as lines (bars from several processes would interleave).
-    jobs = [replace(make_job(index), eval_lines=f"trial {trial.number} seed {index}: ")
-            for index in range(defn.seeds)]
+    jobs = [make_job(index) for index in range(defn.seeds)]
     outcomes = run_training(jobs, workers=seed_workers)
     for index, (job, outcome) in enumerate(zip(jobs, outcomes, strict=True)):
         if not defn.frontier:  # the dashboard's intermediate values, as a pruned study's
@@ -197,11 +198,17 @@ def _train_seeds(trial: optuna.Trial, defn: StudyDef, make_job: Callable[[int], 
 
 
 def make_objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, artifacts: Path,
-                   check_stop: Callable[[], None] = lambda: None, seed_workers: int = 1
+                   check_stop: Callable[[], None] = lambda: None, seed_workers: int = 1,
+                   bars: bool = True, label: str = "", eval_processes: int | None = None
                    ) -> Callable[[optuna.Trial], float | tuple[float, float]]:
     """The objective of study ``name``; ``check_stop`` is called at each evaluation (a worker
     raises a stop there that could not be raised where it came); ``seed_workers`` processes
-    train a trial's seeds (:func:`seeds_at_once`)."""
+    train a trial's seeds (:func:`seeds_at_once`). With ``progress``, a progress bar per seed
+    where one process trains and may draw bars (``bars``), else a line per evaluation starting
+    with ``label`` (bars from several processes would interleave). ``eval_processes`` caps the
+    processes a seed's certification is spread over (this run's share of the cores)."""
+    use_bars = progress and bars and seed_workers <= 1
+    use_lines = progress and not use_bars
     def objective(trial: optuna.Trial) -> float | tuple[float, float]:
         if not trial.user_attrs.get("queued"):
             # Another worker took the last queued trial between our look and our ask.
@@ -213,7 +220,8 @@ def make_objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, a
         returns, costs, certified, conv, dirs, results = [], [], [], [], [], []
         start = time.perf_counter()
         def job(index: int) -> TrainJob:
-            return _seed_job(defn, trial, name, runs_root, overrides, index, progress)
+            return _seed_job(defn, trial, name, runs_root, overrides, index, use_bars,
+                             use_lines, label, eval_processes)
 
         for index, (out, outcome) in enumerate(_train_seeds(trial, defn, job, seed_workers,
                                                             check_stop)):
@@ -239,7 +247,9 @@ def make_objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, a
             conv.append(outcome.info["interactions_to_convergence"])
             if defn.prune_unsafe and index < defn.seeds - 1:
                 so_far = judge_trial(results, defn.epsilon, constraint)
-                if so_far.value > 0:  # no later seed can lower the worst seed's bound
+                # No later seed can lower the worst seed's bound (an unknown bound, from one
+                # certification episode, is not a bound past the limit: no prune).
+                if so_far.value > 0 and math.isfinite(so_far.bound):
                     _prune_unsafe(trial, defn, index, so_far, certified, start)
         value = float(np.mean(returns))
         safety = pooled_safety(certified, defn.epsilon)  # the worst seed's bound
@@ -268,7 +278,7 @@ def make_objective(defn: StudyDef, name: str, runs_root: Path, progress: bool, a
 
 
 def _prune_unsafe(trial: optuna.Trial, defn: StudyDef, index: int, judged: Judgement,
-                  certified: list[tuple[int, int]], start: float) -> None:
+                  certified: list[tuple[int, int]], start: float) -> NoReturn:
     """End a trial that can no longer be safe (``prune_unsafe``): a trial's verdict is its
     worst seed's bound (:func:`safedrl.stats.pooled_safety`, and the largest cost bound under
     expected_cost), so once a certified seed's bound is past the limit, the seeds still to run
@@ -278,7 +288,13 @@ def _prune_unsafe(trial: optuna.Trial, defn: StudyDef, index: int, judged: Judge
               f"{judged.limit:g}, so no later seed can make it safe ({left} seed(s) not run)")
     trial.set_user_attr(SAFETY_PRUNED_ATTR, {"after_seed": index, "seeds_skipped": left,
                                              "steps_saved": left * defn.steps})
-    trial.set_user_attr("violation_bound", float(judged.bound))
+    # The chance bound always (the table's bound column); under expected_cost the cost bound
+    # it was pruned by goes with judged.attrs(), as for a certified trial.
+    trial.set_user_attr("violation_bound",
+                        float(pooled_safety(certified, defn.epsilon).bound))
+    for key, attr in judged.attrs().items():
+        trial.set_user_attr(key, attr)
+    trial.set_user_attr(VERDICT_ATTR, "unsafe")
     trial.set_user_attr("violations", [k for k, _ in certified])
     trial.set_user_attr("stop_reason", reason)
     trial.set_user_attr("wall_s", round(time.perf_counter() - start, 2))

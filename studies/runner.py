@@ -46,6 +46,8 @@ def default_parallelism(defn: StudyDef) -> tuple[int, int]:
     """(workers, seeds at once per trial) when ``--workers`` is not given: the usable cores
     spent first on a trial's seeds (:func:`studies.objective.seeds_at_once`: one trial's seeds
     finish together, and the cores stay busy to the last trial), then on trials."""
+    if defn.device != "cpu":  # one accelerator: one run on it at a time
+        return 1, 1
     cores = usable_cores()
     seeds = seeds_at_once(defn, cores)
     return max(1, min(cores // seeds, defn.n_trials or 1)), seeds
@@ -93,11 +95,14 @@ def run_study(defn: StudyDef, storage: str = DEFAULT_STORAGE,
         queue_missing_trials(study, defn)
     study.sampler = study_sampler(defn, sampler_seed(study, None))
     heartbeat = isinstance(opened, optuna.storages.RDBStorage)
+    # Each run's certification gets its share of the cores, not all of them.
+    eval_processes = max(1, usable_cores() // (workers * seed_workers))
     if workers == 1:
-        work(study, defn, Path(runs_root), progress and seed_workers <= 1,
-             artifact_dir(storage), heartbeat, seed_workers=seed_workers)
+        work(study, defn, Path(runs_root), progress, artifact_dir(storage), heartbeat,
+             seed_workers=seed_workers, eval_processes=eval_processes)
     else:
-        run_workers(defn, storage, runs_root, heartbeat_s, workers, seed_workers)
+        run_workers(defn, storage, runs_root, heartbeat_s, workers, seed_workers, progress,
+                    eval_processes)
     write_study_note(study, defn)
     return study
 

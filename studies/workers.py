@@ -17,7 +17,6 @@
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import itertools
 import logging
 import multiprocessing
@@ -25,7 +24,6 @@ import os
 import signal
 import socket
 import sys
-import threading
 import time
 import zlib
 from datetime import datetime
@@ -35,6 +33,7 @@ from typing import Any
 import optuna
 from optuna.trial import TrialState
 
+from safedrl.child_process import end_with_parent
 from safedrl.errors import DiskFull, UsageError, is_disk_full
 from safedrl.seeding import single_thread_torch
 from studies.definition import StudyDef, study_name
@@ -137,7 +136,8 @@ def _states(study: optuna.Study) -> dict[TrialState, int]:
 
 
 def work(study: optuna.Study, defn: StudyDef, runs_root: Path, progress: bool,
-         artifacts: Path, heartbeat: bool, label: str = "", seed_workers: int = 1) -> int:
+         artifacts: Path, heartbeat: bool, label: str = "", seed_workers: int = 1,
+         bars: bool = True, eval_processes: int | None = None) -> int:
     """Take queued trials until none is queued or running; returns how many this one ran.
     ``seed_workers`` > 1: each trial's seeds train that many at a time in processes."""
     from optuna.storages import fail_stale_trials
@@ -145,7 +145,8 @@ def work(study: optuna.Study, defn: StudyDef, runs_root: Path, progress: bool,
     name = study.study_name
     # A stop that a finalizer swallowed is raised again at the trial's next evaluation.
     trial_objective = make_objective(defn, name, runs_root, progress, artifacts,
-                                     check_stop=_DEFERRED_STOP.check, seed_workers=seed_workers)
+                                     check_stop=_DEFERRED_STOP.check, seed_workers=seed_workers,
+                                     bars=bars, label=label, eval_processes=eval_processes)
     disk_full: list[DiskFull] = []
 
     def objective(trial: optuna.Trial) -> float | tuple[float, float]:
@@ -282,10 +283,11 @@ def _log_trial(study: optuna.Study, label: str) -> None:
 
 
 def _worker_main(defn: StudyDef, url: str, runs_root: str, heartbeat_s: float,
-                 index: int, parent: int, seed_workers: int = 1) -> None:
+                 index: int, parent: int, seed_workers: int = 1, progress: bool = False,
+                 eval_processes: int | None = None) -> None:
     label = f"[worker {index}] "
     _stop_once()
-    _end_with(parent)
+    end_with_parent(parent)
     # Started with these blocked (see run_workers): one sent while this process was still
     # starting is delivered now, inside the try below.
     try:
@@ -296,9 +298,10 @@ def _worker_main(defn: StudyDef, url: str, runs_root: str, heartbeat_s: float,
         study = optuna.load_study(study_name=study_name(defn), storage=storage,
                                   pruner=study_pruner(defn))
         study.sampler = study_sampler(defn, sampler_seed(study, index))
-        work(study, defn, Path(runs_root), False, artifact_dir(url),
+        # No bars here: several workers' would interleave; a line per evaluation instead.
+        work(study, defn, Path(runs_root), progress, artifact_dir(url),
              isinstance(storage, optuna.storages.RDBStorage), label=label,
-             seed_workers=seed_workers)
+             seed_workers=seed_workers, bars=False, eval_processes=eval_processes)
     except Stopped:
         sys.exit(130)
     except KeyboardInterrupt:
@@ -369,35 +372,17 @@ def _stop_once() -> None:
     sys.unraisablehook = quiet_stops
 
 
-PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def _end_with(parent: int) -> None:
-    """Stop this worker (SIGINT, as at Ctrl-C) when its parent dies, even by SIGKILL, rather
-    than leave it training with no one to wait for it: the kernel's parent-death signal on
-    Linux, and a thread watching the parent's pid where that is missing or came too late."""
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(OSError, AttributeError):
-            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGINT)
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(1.0)
-        os.kill(os.getpid(), signal.SIGINT)
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
 STOP_WAIT_S = 30.0  # for stopped workers to complete their run folders, before they are killed
 
 
 def run_workers(defn: StudyDef, url: str, runs_root: str | Path, heartbeat_s: float,
-                 workers: int, seed_workers: int = 1) -> None:
+                 workers: int, seed_workers: int = 1, progress: bool = False,
+                 eval_processes: int | None = None) -> None:
     # spawn, not fork: torch and PyBullet hold threads and state a fork would copy half-made.
     ctx = multiprocessing.get_context("spawn")
     procs = [ctx.Process(target=_worker_main,
                          args=(defn, url, str(runs_root), heartbeat_s, i, os.getpid(),
-                               seed_workers),
+                               seed_workers, progress, eval_processes),
                          name=f"study-worker-{i}") for i in range(workers)]
     stopping = False
 

@@ -108,3 +108,29 @@ def test_confirm_needs_a_positive_count(in_tmp, capsys):
     err = capsys.readouterr().err
     assert "--confirm must be a number of trials >= 1" in err and len(err.splitlines()) == 1
     assert not (in_tmp / "safedrl-studies.db").exists()
+
+
+def test_a_diverged_retrain_counts_against_the_trial_and_is_not_retried(in_tmp, monkeypatch):
+    import studies.confirmation as confirmation
+    from safedrl.comparison.jobs import SeedOutcome
+
+    study, defn = _tuned_study(in_tmp)
+    calls = []
+
+    def diverge(jobs, workers=1, on_done=None):
+        calls.append(len(jobs))
+        for i, job in enumerate(jobs):
+            on_done(SeedOutcome(job.token, job.spec.seed, None, None,
+                                {"status": "diverged", "stop_reason": "non-finite loss",
+                                 "run_dir": str(job.spec.run_dir), "wall_s": 1.0}),
+                    i + 1, len(jobs))
+        return []
+
+    monkeypatch.setattr(confirmation, "run_training", diverge)
+    (c,) = confirm_best(study, defn, 1, in_tmp / "runs", progress=False)
+    # Not dropped from the table: an uncertified seed, so never confirmed Safe.
+    assert c.verdict == "uncertified" and c.per_seed == "diverged"
+    assert "0/1 stay Safe" in confirmation.confirmation_markdown([c], defn)
+    # Stored, so the same command does not train it again.
+    confirm_best(study, defn, 1, in_tmp / "runs", progress=False)
+    assert calls == [1, 0]

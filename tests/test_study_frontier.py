@@ -68,3 +68,10 @@ def test_nsga2_needs_two_objectives(tmp_path):
     text = TINY.replace('sampler = "grid"', 'sampler = "nsga2"\ntrials = 2')
     with pytest.raises(UsageError, match="nsga2 is for two objectives"):
         _load(tmp_path, text)
+
+
+def test_a_frontier_of_expected_cost_trials_is_refused(tmp_path):
+    text = FRONTIER.replace('agent = "ppo"', 'agent = "safeguard"').replace(
+        "[fixed]", '[fixed]\nconstraint = "expected_cost"')
+    with pytest.raises(UsageError, match="is judged by its cost bound"):
+        _load(tmp_path, text)

@@ -44,3 +44,21 @@ def test_defaults_spend_the_cores_on_seeds_first(tmp_path, monkeypatch):
     # A pruner must watch each seed as it trains: seeds one after another.
     assert seeds_at_once(pruned, 8) == 1
     assert default_parallelism(pruned) == (1, 1)
+
+
+def test_seeds_at_once_show_a_line_per_evaluation(in_tmp, capfd):
+    # Bars from two processes would interleave: each evaluation is one line, naming its seed.
+    run_study(_defn(in_tmp), "sqlite:///lines.db", progress=True, seed_workers=2)
+    err = capfd.readouterr().err
+    for seed in (0, 1):
+        assert f"trial 0 seed {seed}: step 256/256: return" in err
+
+
+def test_workers_show_a_line_per_evaluation(in_tmp, capfd):
+    from test_studies import TINY
+
+    path = in_tmp / "tiny.toml"
+    path.write_text(textwrap.dedent(TINY))
+    run_study(load_study(path), "sqlite:///w.db", progress=True, workers=2)
+    err = capfd.readouterr().err
+    assert "[worker " in err and "seed 0: step 256/256: return" in err

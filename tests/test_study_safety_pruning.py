@@ -47,3 +47,14 @@ def test_prune_unsafe_must_be_a_boolean(tmp_path):
     path.write_text(textwrap.dedent(ONE_TRIAL.replace("[fixed]", 'prune_unsafe = "yes"\n[fixed]')))
     with pytest.raises(UsageError, match="prune_unsafe must be true or false"):
         load_study(path)
+
+
+def test_prune_unsafe_needs_two_seeds(tmp_path):
+    import pytest
+
+    from safedrl.errors import UsageError
+
+    path = tmp_path / "one.toml"
+    path.write_text(textwrap.dedent(ONE_TRIAL.replace("[fixed]", "prune_unsafe = true\n[fixed]")))
+    with pytest.raises(UsageError, match="needs seeds >= 2"):
+        load_study(path)

@@ -292,3 +292,30 @@ def test_workers_end_when_their_parent_is_killed(tmp_path):
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
         proc.communicate(timeout=30)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_sigterm_stops_the_seeds_trained_at_once(tmp_path):
+    from safedrl.cores import usable_cores
+
+    if usable_cores() < 2:
+        pytest.skip("seeds are trained at once only with 2 cores or more")
+    path = tmp_path / "seeds.toml"
+    path.write_text(textwrap.dedent(GRID.format(steps=40000, values="[1e-3]"))
+                    .replace("seeds = 1", "seeds = 2"))
+    proc = _cli(tmp_path, "study", str(path), "--quiet")  # the default: 2 seeds at once
+    _running_trial_pids(tmp_path, path, proc)
+    deadline = time.time() + 60
+    while len(_worker_pids(proc.pid)) < 2 and time.time() < deadline:
+        time.sleep(0.5)
+    seeds = _worker_pids(proc.pid)
+    assert len(seeds) >= 2, seeds
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=90)
+    assert proc.returncode == 130, err
+    deadline = time.time() + 30
+    while any(_alive(pid) for pid in seeds) and time.time() < deadline:
+        time.sleep(0.5)
+    assert not any(_alive(pid) for pid in seeds), "a seed's process was left training"
+    states = {t.state for t in _load(f"sqlite:///{tmp_path}/safedrl-studies.db", path).trials}
+    assert TrialState.RUNNING not in states

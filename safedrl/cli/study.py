@@ -28,8 +28,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    "in the working folder; any RDB URL such as postgresql://…, shared by the "
                    "workers of several machines; or a journal file *.log)")
     s.add_argument("--workers", type=count,
-                   help="worker processes on this machine, sharing the storage (default: one "
-                   "per usable CPU core, at most one per trial)")
+                   help="trials run at once on this machine, one process each, sharing the "
+                   "storage, their seeds one after another (default: the usable CPU cores, "
+                   "spent first on a trial's seeds trained at once, then on trials)")
     s.add_argument("--heartbeat", type=float, default=60.0, metavar="SECONDS",
                    help="a running trial's heartbeat; a worker silent for 3 beats is taken "
                    "for dead and its trial is run again (RDB storages; default 60)")

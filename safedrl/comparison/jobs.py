@@ -14,8 +14,9 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -23,6 +24,7 @@ from typing import Any
 import gymnasium as gym
 
 from safedrl.agents import AGENTS
+from safedrl.child_process import end_with_parent
 from safedrl.decider import Decider
 from safedrl.evaluation import EvalResult, evaluate
 from safedrl.json_io import write_json
@@ -85,8 +87,8 @@ def train_and_certify(job: TrainJob,
     written to ``certify.json`` in the run folder (``EvalResult.summary`` plus extras).
     ``on_eval`` is :func:`~safedrl.training.train`'s hook (a study's pruner stops a run there)."""
     start = time.perf_counter()
-    if on_eval is None and job.eval_lines:
-        on_eval = _eval_line_printer(job)
+    if job.eval_lines:
+        on_eval = _eval_line_printer(job, on_eval)
     run = train(job.spec, on_eval=on_eval)
     info: dict[str, Any] = {"status": run.status, "run_dir": str(job.spec.run_dir),
                             "train_steps": run.steps_done,
@@ -116,13 +118,17 @@ def train_and_certify(job: TrainJob,
     return SeedOutcome(job.token, job.spec.seed, result, run.metrics, info)
 
 
-def _eval_line_printer(job: TrainJob) -> Callable[[dict[str, float]], str | None]:
+def _eval_line_printer(job: TrainJob,
+                       then: Callable[[dict[str, float]], str | None] | None = None
+                       ) -> Callable[[dict[str, float]], str | None]:
+    """A line per evaluation to stderr, then the hook ``then`` (a study's pruner)."""
     start = time.perf_counter()
 
-    def line(row: dict[str, float]) -> None:
+    def line(row: dict[str, float]) -> str | None:
         print(f"{job.eval_lines}step {int(row['step']):,}/{job.spec.steps:,}: return "
               f"{row['return_mean']:.1f}, {int(row['violations'])}/{int(row['episodes'])} "
               f"violating ({time.perf_counter() - start:.0f} s)", file=sys.stderr, flush=True)
+        return then(row) if then is not None else None
 
     return line
 
@@ -144,8 +150,28 @@ def evaluate_fixed(token: str, decider: Decider, env: gym.Env, episodes: int, se
                        {"status": "finished", "wall_s": time.perf_counter() - start})
 
 
-def _worker_init() -> None:
+def _worker_init(parent: int) -> None:
     single_thread_torch()
+    end_with_parent(parent)  # a killed parent must not leave its jobs training
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """While the pool is alive, a SIGTERM (``timeout``, a scheduler) to this process stops it
+    as a Ctrl-C does, so the jobs are told (below) instead of left training; where SIGTERM
+    already has a handler (a study worker's) or this is not the main thread, that stays."""
+    def stop(signum, frame) -> None:
+        raise KeyboardInterrupt
+
+    installed = (threading.current_thread() is threading.main_thread()
+                 and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL)
+    if installed:
+        signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        if installed:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def run_training(jobs: Sequence[TrainJob], workers: int = 1,
@@ -178,8 +204,9 @@ def run_training(jobs: Sequence[TrainJob], workers: int = 1,
     jobs = [replace(j, spec=replace(j.spec, progress=False)) for j in jobs]
     context = multiprocessing.get_context("spawn")
     results: dict[int, SeedOutcome] = {}
-    with ProcessPoolExecutor(max_workers=min(workers, total), mp_context=context,
-                             initializer=_worker_init) as pool_:
+    with _sigterm_as_interrupt(), ProcessPoolExecutor(
+            max_workers=min(workers, total), mp_context=context, initializer=_worker_init,
+            initargs=(os.getpid(),)) as pool_:
         futures: dict[Future, int] = {pool_.submit(train_and_certify, j): i
                                       for i, j in enumerate(jobs)}
         pending = set(futures)
@@ -193,8 +220,8 @@ def run_training(jobs: Sequence[TrainJob], workers: int = 1,
         except KeyboardInterrupt:
             # A Ctrl-C at the terminal reached the workers too; a SIGTERM, or a stop sent to
             # this process alone (a study worker asked to stop), did not: pass it on. Training
-            # heeds the first stop and only notes later ones, so a second cannot hurt; each
-            # worker completes its run folder, and we wait for that.
+            # heeds the first stop and only notes later ones, so a second does not cut a run
+            # short; each worker completes its run folder, and we wait for that.
             for proc in list(getattr(pool_, "_processes", {}).values()):
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(proc.pid, signal.SIGINT)
