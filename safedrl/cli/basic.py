@@ -104,10 +104,11 @@ def cmd_list(args: argparse.Namespace) -> int:
     print("studies:")
     import tomllib
 
+    name_w = max(map(len, STUDIES), default=14)
     for name, path in STUDIES.items():
         study = tomllib.loads(path.read_text()).get("study", {})
         what = study.get("description") or f"{study.get('agent')} on {study.get('env')}"
-        print(f"  {name:<14} {what}  ({path.name})")
+        print(f"  {name:<{name_w}} {what}  ({path.name})")
     if not STUDIES:
         print("  (none yet)")
     return 0
