@@ -6,36 +6,23 @@ the backup decider acts instead. Either way ``info["executed_action"]`` is what 
 ``info["shield"]`` is 1.0 on a step the backup took, so a learner can learn from what was
 executed and reports can count interventions.
 
-The core never imports ``controllers``: whoever builds the run passes the backup decider in.
+The core never imports ``controllers``: :mod:`safedrl.deployment` is handed the backup decider.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 
 from safedrl.decider import Decider, reset_decider
 
-# (controller name, env id, unwrapped env) → a decider: how a shield gets its backup controller
-# without the core importing ``controllers``.
-BackupMaker = Callable[[str, str, gym.Env], Decider]
-
 
 def shield_name(config: Any) -> str:
     """The backup controller an agent config asks for (its ``shield`` field), or ""."""
     name = getattr(config, "shield", "none")
     return "" if name == "none" else name
-
-
-def deploy(env: gym.Env, config: Any, env_id: str, backup_maker: BackupMaker) -> gym.Env:
-    """``env`` as an agent with ``config`` runs on it: behind its shield if it asks for one."""
-    name = shield_name(config)
-    if not name:
-        return env
-    return Shield(env, backup_maker(name, env_id, env.unwrapped), float(config.shield_margin))
 
 
 class Shield(gym.Wrapper):

@@ -16,8 +16,8 @@ Everything is validated before the folder is made, so a bad name or value leaves
 
 The core does not import ``envs`` (docs/design.md): the caller passes ``env_maker``, a function
 from an env name to an env with the cost fields. :func:`safedrl.app.prepare_run` binds
-``envs.make_env`` (aliases, any gymnasium id) and the controllers' shield backups: call that one
-unless you bring your own worlds.
+``envs.make_env`` (aliases, any gymnasium id) and the controllers (a shield's backup, a
+residual's base): call that one unless you bring your own worlds.
 """
 
 from __future__ import annotations
@@ -43,17 +43,18 @@ from safedrl.agents import AGENTS, Agent
 from safedrl.agents.base import blocks_problem, device_problem, size_problem
 from safedrl.checkpoint import save_atomically, save_checkpoint
 from safedrl.config import apply_overrides, config_to_dict
+from safedrl.deployment import ControllerMaker, deploy, deployed_controllers
 from safedrl.errors import DiskFull, UsageError, is_disk_full
 from safedrl.evaluation import evaluate
 from safedrl.json_io import to_json, write_json
 from safedrl.metrics import METRICS_COLUMNS, interactions_to_convergence
 from safedrl.reproducible import kernel_record
+from safedrl.residual import residual_problem
 from safedrl.resume import FILE as RESUME_FILE
 from safedrl.resume import FORMAT as RESUME_FORMAT
 from safedrl.resume import EpisodeRecorder
 from safedrl.safety import DEFAULT_EPSILON, EpisodeStats
 from safedrl.seeding import seed_everything, single_thread_torch
-from safedrl.shield import BackupMaker, deploy, shield_name
 from safedrl.snapshot import capture, restore
 from safedrl.vector import MAX_ENVS, choose_mode, close_quietly, make_vector_env, transitions
 from safedrl.vector import MODES as VECTOR_MODES
@@ -100,7 +101,7 @@ class RunSpec:
     progress: bool = True
     tensorboard: bool = True
     threshold: float | None = None
-    backup_maker: BackupMaker | None = None
+    controller_maker: ControllerMaker | None = None
     envs: int = 1  # copies of the env stepped together (safedrl.vector)
     device: str = "cpu"  # where the agent's networks and updates run: cpu, cuda[:N] or auto
     vector: str = "sync"  # how its envs step: in this process ("sync") or a subprocess each
@@ -117,12 +118,13 @@ class RunSpec:
         return EpisodeRecorder(self.make_env())
 
     def make_env(self) -> gym.Env:
-        """One env of this run: shielded by the backup controller when the config says so."""
+        """One env of this run, deployed as the config says: on top of the controller its
+        residual corrects, behind its shield."""
         env = self.env_maker(self.env)
-        if not shield_name(self.config):
+        if not deployed_controllers(self.config):
             return env
-        assert self.backup_maker is not None  # prepare_run checked
-        return deploy(env, self.config, self.env_id, self.backup_maker)
+        assert self.controller_maker is not None  # prepare_run checked
+        return deploy(env, self.config, self.env_id, self.controller_maker)
 
 
 def build_config(agent: str, overrides: dict[str, Any] | None = None,
@@ -252,7 +254,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                 eval_every: int | None = None, eval_episodes: int = 10,
                 progress: bool = True, tensorboard: bool = True, envs: int = 1,
                 device: str = "cpu", vector: str = "auto",
-                *, env_maker: EnvMaker, backup_maker: BackupMaker | None = None,
+                *, env_maker: EnvMaker, controller_maker: ControllerMaker | None = None,
                 env_options: dict[str, Any] | None = None, env_imports: tuple[str, ...] = (),
                 vector_kwargs: dict[str, Any] | None = None, resume: bool = False) -> RunSpec:
     """Check every input of a run and choose its folder; raises UsageError on bad input."""
@@ -272,10 +274,12 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     envs_problem = AGENTS[agent].envs_problem(config, envs)
     if envs_problem:
         raise UsageError(envs_problem)
-    shield = shield_name(config)
-    if shield and backup_maker is None:
-        raise UsageError(f"shield={shield!r} needs a backup controller, and this caller "
-                         "gives none (safedrl.app.prepare_run does)")
+    controllers = deployed_controllers(config)
+    wrappers = " and ".join(f"{field}={getattr(config, field)!r}" for field in
+                            ("residual", "shield") if getattr(config, field, "none") != "none")
+    if controllers and controller_maker is None:
+        raise UsageError(f"{wrappers} needs a controller, and this caller gives none "
+                         "(safedrl.app.prepare_run does)")
     probe = env_maker(env)
     try:
         problem = (AGENTS[agent].unsupported(probe.observation_space, probe.action_space)
@@ -283,19 +287,22 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                    or size_problem(AGENTS[agent], config, probe.observation_space,
                                    probe.action_space))
         problem = problem or _learned_info_problem(agent, config, probe)
+        problem = problem or residual_problem(config, probe.action_space)
         env_id = probe.spec.id if probe.spec else env
         threshold = probe.spec.reward_threshold if probe.spec else None
-        if shield and not problem:
-            backup_maker(shield, env_id, probe.unwrapped)  # a UsageError if there is none
+        if not problem:
+            for name in controllers:  # a UsageError if the env has no such controller
+                controller_maker(name, env_id, probe.unwrapped)
         if not problem:
             try:
                 vector = choose_mode(vector, envs, probe)
             except ValueError as exc:
                 problem = str(exc)
-            if vector == "native" and shield:
-                # The shield wraps one env and its controller; a native vector env is many.
-                problem = (f"shield={shield!r} runs one backup controller per env and cannot "
-                           f"wrap a batched vector env: use --vector sync, or no shield")
+            if vector == "native" and controllers:
+                # A shield or residual wraps one env and its controller; a native vector env
+                # is many.
+                problem = (f"{wrappers} runs one controller per env and cannot wrap a "
+                           "batched vector env: use --vector sync, or no shield or residual")
     finally:
         probe.close()
     if problem:
@@ -323,7 +330,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
         every = steps
     return RunSpec(agent, env, env_id, steps, seed, config, preset, run_dir, every,
                    eval_episodes, env_maker, progress=progress, tensorboard=tensorboard,
-                   threshold=threshold, backup_maker=backup_maker, envs=envs, device=device,
+                   threshold=threshold, controller_maker=controller_maker, envs=envs, device=device,
                    vector=vector, env_options=dict(env_options or {}),
                    env_imports=tuple(env_imports), vector_kwargs=dict(vector_kwargs or {}),
                    resume=resume)

@@ -4,7 +4,7 @@ Every trial of a study that cannot run fails the same way, and each rerun queues
 so the search space's points are built into the agent's config (its ``__post_init__`` range
 checks, and those between fields such as ``batch_size <= n_steps``), and the env is made once
 (by :mod:`safedrl.app.bind`, as the runs make it) to see that the agent fits its spaces and
-that each shield the space asks for can be made there.
+that each controller the space deploys (a shield's backup, a residual's base) can be made there.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING, Any
 
 from safedrl.agents import AGENTS
 from safedrl.config import apply_overrides
+from safedrl.deployment import deployed_controllers
 from safedrl.errors import UsageError
-from safedrl.shield import shield_name
 from safedrl.training import build_config
 
 if TYPE_CHECKING:
@@ -33,7 +33,7 @@ def check_runnable(defn: StudyDef) -> None:
     space builds with none of the others' corners: no draw with it could ever run."""
     base = build_config(defn.agent, defn.fixed)
     what = f"{defn.agent} config"
-    shields = {shield_name(base)}
+    controllers = set(deployed_controllers(base))
     works: set[tuple[str, str]] = set()
     failed: list[tuple[dict[str, Any], UsageError]] = []
     for point in _points(defn.space):
@@ -48,11 +48,11 @@ def check_runnable(defn: StudyDef) -> None:
             failed.append((point, exc))
             continue
         works |= {(k, repr(v)) for k, v in point.items()}
-        shields.add(shield_name(config))
+        controllers.update(deployed_controllers(config))
     for point, exc in failed:
         if any((k, repr(v)) not in works for k, v in point.items()) or not point:
             raise _at(defn, point, exc)
-    _check_env(defn, shields - {""})
+    _check_env(defn, controllers)
 
 
 def _at(defn: StudyDef, point: dict[str, Any], exc: UsageError) -> UsageError:
@@ -86,7 +86,7 @@ def _points(space: tuple[Param, ...]) -> Iterator[dict[str, Any]]:
             yield {**first, name: v}
 
 
-def _check_env(defn: StudyDef, shields: set[str]) -> None:
+def _check_env(defn: StudyDef, controllers: set[str]) -> None:
     from envs import resolve_env_id
     from safedrl.app.bind import env_maker, make_controller
 
@@ -103,11 +103,11 @@ def _check_env(defn: StudyDef, shields: set[str]) -> None:
         if problem:
             raise UsageError(f"study file {str(defn.path)!r}: {problem} (env {defn.env})")
         env_id = resolve_env_id(defn.env, defn.imports)
-        for shield in sorted(shields):
-            try:  # the backup each of the trial's runs would make, with its default options
-                make_controller(shield, env_id, env.unwrapped)
+        for name in sorted(controllers):
+            try:  # the controller each of the trial's runs would make, with its default options
+                make_controller(name, env_id, env.unwrapped)
             except UsageError as exc:
-                raise UsageError(f"study file {str(defn.path)!r}: shield {shield!r}: {exc}"
+                raise UsageError(f"study file {str(defn.path)!r}: controller {name!r}: {exc}"
                                  ) from None
     finally:
         env.close()

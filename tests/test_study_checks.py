@@ -95,7 +95,7 @@ CASES = {
                                   "dqn needs a discrete action space"),
     "shield of another env": ('[space.shield]\nvalues = ["none", "drone-pid"]\n',
                               {"agent": "safeguard"},
-                              "shield 'drone-pid': controller 'drone-pid' drives"),
+                              "controller 'drone-pid': controller 'drone-pid' drives"),
 }
 
 

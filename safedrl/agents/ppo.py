@@ -48,12 +48,14 @@ from safedrl.buffers import RolloutBuffer
 from safedrl.config import check, check_network, check_policy_blocks
 from safedrl.networks import mlp
 from safedrl.normalization import Normalizer, check_normalization
+from safedrl.residual import check_residual
 
 
 def check_rollout_config(cfg: Any) -> None:
     """The checks every config of an agent on :class:`PPO`'s rollouts shares (PPO's, TRPO's)."""
     check_network(cfg.topology, cfg.activation)
     check_policy_blocks(cfg.policy_blocks)
+    check_residual(cfg)
     check(cfg.lr > 0, f"lr must be positive, got {cfg.lr}")
     check(0.0 <= cfg.gamma <= 1.0, f"gamma must lie in [0, 1], got {cfg.gamma}")
     check(0.0 <= cfg.gae_lambda <= 1.0, "gae_lambda must lie in [0, 1]")
@@ -86,6 +88,10 @@ class PPOConfig:
     # observation, each giving its slice of the action (parameter sharing across a swarm's
     # vehicles: n_drones); the critic sees the whole observation.
     policy_blocks: int = 1
+    # A controller whose action this agent's corrects (safedrl/residual.py): the env runs
+    # clip(base + residual_scale * action). "none": the agent's action runs alone.
+    residual: str = "none"
+    residual_scale: float = 0.2
 
     def __post_init__(self) -> None:
         check_rollout_config(self)

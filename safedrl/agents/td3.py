@@ -51,6 +51,7 @@ from safedrl.agents.base import Agent
 from safedrl.buffers import ReplayBuffer
 from safedrl.config import check, check_network, check_policy_blocks
 from safedrl.networks import mlp, polyak_update
+from safedrl.residual import check_residual
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,10 @@ class TD3Config:
     # observation, each giving its slice of the action (parameter sharing across a swarm's
     # vehicles: n_drones); the critics see the whole observation and action.
     policy_blocks: int = 1
+    # A controller whose action this agent's corrects (safedrl/residual.py): the env runs
+    # clip(base + residual_scale * action). "none": the agent's action runs alone.
+    residual: str = "none"
+    residual_scale: float = 0.2
     # With policy_blocks > 1: learn from the env's per-vehicle rewards (info["vehicle_rewards"],
     # the swarm's), the critics shared like the policy, each valuing one vehicle's own return
     # from its own observation and action (independent learners with parameter sharing).
@@ -81,6 +86,7 @@ class TD3Config:
     def __post_init__(self) -> None:
         check_network(self.topology, self.activation)
         check_policy_blocks(self.policy_blocks)
+        check_residual(self)
         check(not self.vehicle_rewards or self.policy_blocks > 1,
               "vehicle_rewards=true needs policy_blocks > 1 (one block per vehicle)")
         check(self.lr > 0, f"lr must be positive, got {self.lr}")

@@ -60,6 +60,7 @@ from safedrl.config import check, check_network, check_policy_blocks
 from safedrl.lagrange import MEASURED_LOG_KEYS, check_constraint, constraint_multiplier
 from safedrl.networks import mlp, polyak_update
 from safedrl.normalization import Normalizer, check_normalization
+from safedrl.residual import check_residual
 from safedrl.safety import DEFAULT_COST_LIMIT, Constraint, ViolationIndicator, take_measured_cost
 
 DISCRETE_DELTA = 0.1  # the survey's trust region
@@ -107,10 +108,15 @@ class TRACEConfig:
     # observation, each giving its slice of the action (parameter sharing across a swarm's
     # vehicles: n_drones); the critic sees the whole observation.
     policy_blocks: int = 1
+    # A controller whose action this agent's corrects (safedrl/residual.py): the env runs
+    # clip(base + residual_scale * action). "none": the agent's action runs alone.
+    residual: str = "none"
+    residual_scale: float = 0.2
 
     def __post_init__(self) -> None:
         check_network(self.topology, self.activation)
         check_policy_blocks(self.policy_blocks)
+        check_residual(self)
         check(self.lr > 0 and self.critic_lr > 0, "learning rates must be positive")
         check(0.0 <= self.gamma <= 1.0, f"gamma must lie in [0, 1], got {self.gamma}")
         check(self.n_steps > 0, f"n_steps must be positive, got {self.n_steps}")

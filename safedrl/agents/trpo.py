@@ -77,6 +77,10 @@ class TRPOConfig:
     # observation, each giving its slice of the action (parameter sharing across a swarm's
     # vehicles: n_drones); the critic sees the whole observation.
     policy_blocks: int = 1
+    # A controller whose action this agent's corrects (safedrl/residual.py): the env runs
+    # clip(base + residual_scale * action). "none": the agent's action runs alone.
+    residual: str = "none"
+    residual_scale: float = 0.2
 
     def __post_init__(self) -> None:
         check_rollout_config(self)

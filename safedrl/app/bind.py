@@ -36,7 +36,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     # options leave out max_episode_steps: envs/options.py).
     native = make_kwargs(resolve_env_id(env, maker.imports), maker.options)
     return training.prepare_run(agent, env, steps, seed, overrides, preset, out,
-                                env_maker=maker, backup_maker=make_controller,
+                                env_maker=maker, controller_maker=make_controller,
                                 env_options=dict(maker.options), env_imports=maker.imports,
                                 vector_kwargs=native, **options)
 

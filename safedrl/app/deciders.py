@@ -15,8 +15,8 @@ from envs import EnvMaker, resolve_env_id
 from safedrl.agents import AGENTS
 from safedrl.app.bind import make_controller
 from safedrl.checkpoint import load_agent, load_checkpoint
+from safedrl.deployment import deploy
 from safedrl.errors import UsageError
-from safedrl.shield import deploy
 
 Kind = Literal["controller", "agent", "checkpoint"]
 
@@ -72,7 +72,8 @@ def trained_env_setup(token: str) -> dict[str, Any] | None:
 
 
 def deployed_env(env: gym.Env, decider: Any, env_name: str) -> gym.Env:
-    """The env as the decider is deployed on it: behind its shield if its config has one."""
+    """The env as the decider is deployed on it: on its residual's base controller, behind its
+    shield, as its config says."""
     return deploy(env, getattr(decider, "config", None), resolve_env_id(env_name),
                   make_controller)
 

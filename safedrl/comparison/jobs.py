@@ -29,6 +29,7 @@ from safedrl.decider import Decider
 from safedrl.evaluation import EvalResult, evaluate
 from safedrl.json_io import write_json
 from safedrl.parallel_evaluation import DeciderOnEnv, evaluate_in_processes
+from safedrl.residual import residual_name
 from safedrl.seeding import seed_everything, single_thread_torch
 from safedrl.shield import shield_name
 from safedrl.training import RunSpec, train
@@ -105,14 +106,15 @@ def train_and_certify(job: TrainJob,
                                        job.spec.env)
     else:
         seed_everything(job.seed)
-        env = job.spec.make_env()  # behind the shield the config asks for, as it was trained
+        env = job.spec.make_env()  # deployed as the config asks (shield, residual), as trained
         try:
             result = evaluate(run.agent, env, job.episodes, job.seed, job.token, job.spec.env)
         finally:
             env.close()
     result.extra.update({"kind": "agent", "agent": job.spec.agent, "train_seed": job.spec.seed,
                          "train_steps": run.steps_done, "run_dir": str(job.spec.run_dir),
-                         "shield": shield_name(job.spec.config)})
+                         "shield": shield_name(job.spec.config),
+                         "residual": residual_name(job.spec.config)})
     write_json(job.spec.run_dir / "certify.json", result.summary(job.epsilon))
     info["wall_s"] = time.perf_counter() - start
     return SeedOutcome(job.token, job.spec.seed, result, run.metrics, info)
@@ -146,6 +148,7 @@ def evaluate_fixed(token: str, decider: Decider, env: gym.Env, episodes: int, se
         result = evaluate(decider, env, episodes, seed, token, env_name)
     result.extra.update(extra)
     result.extra.setdefault("shield", shield_name(getattr(decider, "config", None)))
+    result.extra.setdefault("residual", residual_name(getattr(decider, "config", None)))
     return SeedOutcome(token, None, result, None,
                        {"status": "finished", "wall_s": time.perf_counter() - start})
 

@@ -64,7 +64,7 @@ def comparison_row(outcomes: Sequence[SeedOutcome], epsilon: float,
     row: dict[str, Any] = {}
     if len(results) == 1:  # a single evaluation keeps all its diagnostics (solve times …)
         row.update(results[0].extra)
-    for key in ("kind", "agent", "checkpoint", "shield"):
+    for key in ("kind", "agent", "checkpoint", "shield", "residual"):
         if key in results[0].extra:
             row[key] = results[0].extra[key]
     row.pop("train_seed", None)
