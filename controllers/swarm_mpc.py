@@ -112,6 +112,10 @@ class SwarmMPCController(MultipleShootingMPC):
     options: Options
 
     def __init__(self, env: gym.Env, options: MPCOptions | None = None, **changes: Any):
+        mode = getattr(getattr(env, "unwrapped", env), "action_mode", "motors")
+        if mode != "motors":  # its model's input is the motors, and so is its plan
+            raise OptionError(f"the swarm MPC commands motors; this swarm has "
+                              f"action_mode={mode!r} (use the default, 'motors')")
         # Per vehicle solve, since construction (the base's counts are per decision).
         self._vehicle_solves = 0
         self._slack_solves = 0

@@ -16,6 +16,10 @@ have. Per vehicle, every decision:
    that vehicles meeting head-on at the circle's centre pass each other rather than stall
    (a symmetric field has an equilibrium there);
 4. the sum, cut to ``carrot`` again, replaces the goal error in the PID's observation.
+
+With the swarm's ``action_mode="position"`` the vehicles' own PIDs are in the env: the
+controller then commands the bent carrot itself (over ``reference_range``), and flies as it
+does on motor commands (the same PID, from the true state instead of the float32 observation).
 """
 
 from __future__ import annotations
@@ -58,6 +62,10 @@ class SwarmRuleController:
         self.obstacles = int(getattr(world, "nearest_obstacles", 0))
         self.per_vehicle = PER_VEHICLE_STATE + 6 * self.neighbours + 3 * self.obstacles
         self.pids = [DronePIDController(world) for _ in range(self.n)]
+        # None: motor commands through this controller's PIDs; else the env's PIDs fly the
+        # carrot, given in units of this many metres.
+        self.reference = (float(world.reference_range)
+                          if getattr(world, "action_mode", "motors") == "position" else None)
 
     def reset(self) -> None:
         for pid in self.pids:
@@ -94,6 +102,9 @@ class SwarmRuleController:
         commands = []
         for i, pid in enumerate(self.pids):
             own = obs[i * self.per_vehicle:(i + 1) * self.per_vehicle]
+            if self.reference is not None:
+                commands.append(np.clip(self._shaped_error(own) / self.reference, -1.0, 1.0))
+                continue
             view = own[:PER_VEHICLE_STATE].copy()
             view[0:3] = self._shaped_error(own)
             commands.append(pid.act(view))

@@ -11,8 +11,14 @@ physics steps, thrust and drag torque applied as one body-frame wrench per physi
   ``obstacle_radius``, floor to ceiling) stand at random places inside the circle, at least
   0.35 m (or obstacle_radius + clearance + 0.1 m, if more) from every start and goal and from
   each other. A field that cannot be placed so is an error when the env is made.
-- **Action**: a Box of 4N motor commands in [-1, 1], four per vehicle in vehicle order, motor
-  k of vehicle i turning at ``HOVER_RPM · (1 + rpm_range · a)``.
+- **Action** (``action_mode``): ``"motors"`` (default) a Box of 4N motor commands in [-1, 1],
+  four per vehicle in vehicle order, motor k of vehicle i turning at
+  ``HOVER_RPM · (1 + rpm_range · a)``; ``"position"`` a Box of 3N in [-1, 1], three per
+  vehicle: a position reference relative to the vehicle, ``reference_range · a`` metres
+  (0.7 m, the rule controller's carrot), that the vehicle's cascaded PID
+  (:mod:`envs.crazyflie_pid`, fresh at every reset) flies toward from its true state, as
+  gym-pybullet-drones' ``ActionType.PID`` flies a target position. The rule controller flies
+  both modes the same way; the MPC commands motors only.
 - **Observation** (flattened, vehicle by vehicle, float32), per vehicle: goal − position (3),
   roll, pitch, yaw (3), world-frame velocity (3), body-frame angular velocity (3); then, for
   its ``neighbours`` nearest other vehicles (nearest first), their position and velocity
@@ -56,12 +62,14 @@ import pybullet_data
 
 from envs import crazyflie as cf
 from envs.bullet_camera import camera_frame
+from envs.crazyflie_pid import CascadedPID, PIDGains
 from envs.drone import body_state, hover_terms, tilt
 from envs.quiet_pybullet import p
 
 COLLISION_REWARD = -1000.0
 EPISODE_STEPS = 300  # the registration's max_episode_steps, when the env has no spec
 MAX_VEHICLES = 8
+ACTION_MODES = ("motors", "position")
 MAX_OBSTACLES = 16
 FAR = 10.0  # m: how a missing neighbour or obstacle reads
 START_HEIGHT = 1.0  # m
@@ -76,7 +84,8 @@ class SwarmEnv(gym.Env):
                  ceiling: float = 2.0, separation: float = 0.2, clearance: float = 0.1,
                  tilt_limit: float = 0.5, rpm_range: float = 0.05, position_weight: float = 1.0,
                  neighbours: int = 2, nearest_obstacles: int = 2, physics_hz: int = 240,
-                 control_hz: int = 30, render_mode: str | None = None):
+                 control_hz: int = 30, action_mode: str = "motors",
+                 reference_range: float = 0.7, render_mode: str | None = None):
         if not 1 <= n_drones <= MAX_VEHICLES:
             raise ValueError(f"n_drones must lie in [1, {MAX_VEHICLES}], got {n_drones}")
         if not 0 <= obstacles <= MAX_OBSTACLES:
@@ -101,6 +110,12 @@ class SwarmEnv(gym.Env):
                              "start in the danger set; use a larger start_radius")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode must be one of {', '.join(map(repr, ACTION_MODES))}"
+                             f", got {action_mode!r}")
+        if not 0.0 < reference_range < math.inf:
+            raise ValueError(f"reference_range must be > 0, got {reference_range}")
+        self.action_mode, self.reference_range = action_mode, float(reference_range)
         self.n, self.n_obstacles = int(n_drones), int(obstacles)
         self.obstacle_radius, self.start_radius = float(obstacle_radius), float(start_radius)
         self.arena, self.floor, self.ceiling = float(arena), float(floor), float(ceiling)
@@ -115,7 +130,10 @@ class SwarmEnv(gym.Env):
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": control_hz}
         per_vehicle = 12 + 6 * self.neighbours + 3 * self.nearest_obstacles
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (4 * self.n,), np.float32)
+        per_action = 4 if action_mode == "motors" else 3
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (per_action * self.n,), np.float32)
+        self._pids = ([CascadedPID(PIDGains(), self.rpm_range, self.control_hz)
+                       for _ in range(self.n)] if action_mode == "position" else [])
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.n * per_vehicle,),
                                                 np.float32)
 
@@ -285,13 +303,25 @@ class SwarmEnv(gym.Env):
                                               physicsClientId=c)
             p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
         self._read_states()
+        for pid in self._pids:
+            pid.reset()
         spec = getattr(self, "spec", None)  # TimeLimit's limit, which --env-set may change
         self._episode_steps = int(getattr(spec, "max_episode_steps", None) or EPISODE_STEPS)
         self._steps = 0
         return self._observation(), self._safety([])
 
+    def _motor_commands(self, action) -> np.ndarray:
+        """The (N, 4) motor commands of an action in this env's ``action_mode``."""
+        if self.action_mode == "motors":
+            return np.clip(np.asarray(action, dtype=np.float64).reshape(self.n, 4), -1.0, 1.0)
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.n, 3), -1.0, 1.0)
+        return np.array([pid.command(self.reference_range * a_i, s["euler"], s["vel"],
+                                     s["omega_body"])
+                         for pid, a_i, s in zip(self._pids, a, self._states, strict=True)],
+                        dtype=np.float64)
+
     def step(self, action):
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.n, 4), -1.0, 1.0)
+        a = self._motor_commands(action)
         wrenches = [cf.wrench_from_rpm(cf.HOVER_RPM * (1.0 + self.rpm_range * a_i))
                     for a_i in a]
         c, frame = self.client, p.LINK_FRAME

@@ -140,6 +140,8 @@ def test_one_to_eight_vehicles(n):
     ({"separation": "0"}, "separation must be > 0"), ({"arena": "1.0"}, "arena"),
     ({"obstacle_radius": "0.5"}, "4 obstacles cannot be placed"),
     ({"n_drones": "8", "separation": "1.0"}, "closer than the separation"),
+    ({"action_mode": "rpm"}, "action_mode must be one of 'motors', 'position'"),
+    ({"reference_range": "0"}, "reference_range must be > 0"),
 ])
 def test_bad_options_are_one_line(options, message):
     from safedrl.errors import UsageError
@@ -148,10 +150,10 @@ def test_bad_options_are_one_line(options, message):
         make_env("swarm", options=options)
 
 
-def _fly(seed, controller):
+def _fly(seed, controller, options=None):
     from controllers import make_controller
 
-    env = make_env("swarm")
+    env = make_env("swarm", options=options)
     try:
         rule = make_controller(controller, "safedrl/Swarm-v0", env)
         obs, _ = env.reset(seed=seed)
@@ -191,3 +193,44 @@ def test_it_renders_its_obstacles_red_and_the_same_episodes(tmp_path):
     frame = iio.imread(next((tmp_path / "v").glob("*.mp4")), index=5)
     r, g, b = (frame[..., i].astype(int) for i in range(3))
     assert frame.shape == (360, 480, 3) and ((r > 120) & (r > 2 * g) & (r > 2 * b)).sum() > 200
+
+
+def test_position_mode_is_a_gymnasium_env_with_three_numbers_a_vehicle():
+    env = make_env("swarm", options={"action_mode": "position"})
+    try:
+        check_env(env.unwrapped, skip_render_check=True)
+        assert env.action_space.shape == (9,) and env.observation_space.shape == (90,)
+        obs, _ = env.reset(seed=1)
+        start = np.array([s["pos"] for s in env.unwrapped.states()])
+        toward = np.zeros(9)
+        toward[0] = 1.0  # vehicle 0: 0.7 m along +x; the others hold where they are
+        for _ in range(45):
+            obs, _, terminated, _, info = env.step(toward)
+            assert not terminated
+        moved = np.array([s["pos"] for s in env.unwrapped.states()]) - start
+        assert 0.4 < moved[0, 0] < 0.9 and abs(moved[0, 1]) < 0.1  # its PID flew it there
+        assert np.abs(moved[1:]).max() < 0.1
+    finally:
+        env.close()
+
+
+def test_the_rule_controller_flies_both_action_modes_alike():
+    # Its PIDs move into the env in position mode and read the true state there instead of
+    # the float32 observation: the same flights to rounding (equal to 0.01 on these seeds).
+    for seed in (0, 5):
+        motors, _, d_motors = _fly(seed, "rule")
+        position, _, d_position = _fly(seed, "rule", {"action_mode": "position"})
+        assert position == pytest.approx(motors, rel=1e-3)
+        np.testing.assert_allclose(d_position, d_motors, atol=0.01)
+
+
+def test_the_mpc_refuses_position_mode_in_one_line():
+    from controllers import make_controller
+    from safedrl.errors import UsageError
+
+    env = make_env("swarm", options={"action_mode": "position"})
+    try:
+        with pytest.raises(UsageError, match="commands motors; this swarm has action_mode"):
+            make_controller("mpc", "safedrl/Swarm-v0", env)
+    finally:
+        env.close()
