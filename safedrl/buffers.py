@@ -145,6 +145,8 @@ class RolloutBuffer:
         self.next_values = np.zeros(n_steps, dtype=np.float32)
         self.next_cost_values = np.zeros(n_steps, dtype=np.float32)
         self.episode_ends = np.zeros(n_steps, dtype=np.float32)
+        # A step whose action a shield chose, not the policy: an off-policy sample.
+        self.shielded = np.zeros(n_steps, dtype=bool)
         # The last slot of every lane but the final one: where one env's stretch stops and the
         # next env's begins (the final slot is the rollout's end, handled as it always was).
         self.lane_cuts = np.zeros(n_steps, dtype=bool)
@@ -169,8 +171,9 @@ class RolloutBuffer:
         return lane * self.lane_size + self.lane_pos[lane]
 
     def add(self, obs, action, log_prob: float, reward: float, cost: float, value: float,
-            cost_value: float, lane: int = 0) -> None:
+            cost_value: float, lane: int = 0, shielded: bool = False) -> None:
         i = self.next_slot(lane)
+        self.shielded[i] = shielded
         self.obs[i] = obs
         self.actions[i] = action
         self.log_probs[i] = log_prob

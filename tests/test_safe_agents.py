@@ -244,6 +244,42 @@ def test_a_shielded_step_stores_the_log_probability_of_what_ran():
         assert float(stored) == pytest.approx(expected, abs=1e-6)
 
 
+def _update_after_improbable_takeovers(monkeypatch, max_log_ratio=None, dual_clip=None
+                                       ) -> tuple[Safeguard, dict[str, float]]:
+    """Safeguard's update on a rollout whose shielded steps the behaviour policy made
+    improbable (a log-probability of −300, as a narrow policy gives a backup's action far from
+    its mean), punished: the ratio of such a step is e^295, inf in float32."""
+    if max_log_ratio is not None:
+        monkeypatch.setattr("safedrl.agents.ppo.MAX_LOG_RATIO", max_log_ratio)
+    if dual_clip is not None:
+        monkeypatch.setattr("safedrl.agents.ppo.SHIELDED_DUAL_CLIP", dual_clip)
+    space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    agent = Safeguard(space, space, SafeguardConfig(n_steps=64, batch_size=16, n_epochs=2),
+                      seed=0)
+    obs = np.full(2, 0.3, np.float32)
+    for t in range(64):
+        proposed = agent.act(obs, explore=True)
+        shielded = t % 4 == 0
+        executed = np.array([1.0, -1.0], np.float32) if shielded else proposed
+        if t == 63:  # the update runs inside this last observe
+            agent.buffer.log_probs[agent.buffer.shielded] = -300.0
+        logs = agent.observe(obs, executed, -1.0 if shielded else 1.0, 0.0, obs, False, False)
+    return agent, logs
+
+
+def test_improbable_shielded_steps_leave_the_update_finite_and_bounded(monkeypatch):
+    agent, logs = _update_after_improbable_takeovers(monkeypatch)
+    assert all(torch.isfinite(p).all() for p in agent.net.parameters())
+    # The dual clip bounds each shielded sample's objective by 3|A| (|A| of a few units after
+    # normalisation); without it the capped ratio e^20 makes the loss about 10^8.
+    assert abs(logs["policy_loss"]) < 10.0
+    _, unbounded = _update_after_improbable_takeovers(monkeypatch, dual_clip=math.inf)
+    assert abs(unbounded["policy_loss"]) > 1e6
+    # Without the cap on the log-ratio, inf × a zero gradient is NaN: the case the cap is for.
+    broken, _ = _update_after_improbable_takeovers(monkeypatch, max_log_ratio=math.inf)
+    assert not all(torch.isfinite(p).all() for p in broken.net.parameters())
+
+
 @pytest.mark.parametrize("cls,cfg", [(Safeguard, {"n_steps": 256, "batch_size": 64}),
                                      (TRACE, {"lagrange_interval": 256})])
 def test_the_multiplier_is_what_keeps_the_agent_off_the_ledge(cls, cfg):

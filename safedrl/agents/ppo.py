@@ -50,6 +50,12 @@ from safedrl.networks import mlp
 from safedrl.normalization import Normalizer, check_normalization
 from safedrl.residual import check_residual
 
+# The cap on a minibatch's log-ratio (a ratio of e^20 ≈ 5·10⁸), and the dual clip's bound on a
+# shielded sample's objective: c·A for A < 0, with Ye et al.'s c = 3 ("Mastering Complex
+# Control in MOBA Games with Deep Reinforcement Learning", AAAI 2020).
+MAX_LOG_RATIO = 20.0
+SHIELDED_DUAL_CLIP = 3.0
+
 
 def check_rollout_config(cfg: Any) -> None:
     """The checks every config of an agent on :class:`PPO`'s rollouts shares (PPO's, TRPO's)."""
@@ -276,7 +282,8 @@ class PPO(Agent):
                                + (f" for env {env}" if len(self._pending) > 1 else ""))
         p_obs, p_action, log_prob, value, cost_value = pending
         self._pending[env] = None
-        if not self._same_action(action, p_action):
+        shielded = not self._same_action(action, p_action)
+        if shielded:
             # A shield replaced the proposal: store what ran, with its probability under the
             # policy that was asked (the behaviour policy of this step).
             p_action = np.asarray(action, dtype=self.buffer.actions.dtype)
@@ -286,7 +293,8 @@ class PPO(Agent):
                 log_prob = float(self.net.log_prob(d, a)[0])
         buf = self.buffer
         reward = self.normalizer.reward(reward, terminated or truncated, env)
-        buf.add(p_obs, p_action, log_prob, reward, cost, value, cost_value, lane=env)
+        buf.add(p_obs, p_action, log_prob, reward, cost, value, cost_value, lane=env,
+                shielded=shielded)
         if terminated:
             buf.set_next_values(0.0, 0.0, True, lane=env)
         elif truncated or buf.lane_full(env):
@@ -315,6 +323,8 @@ class PPO(Agent):
         obs = torch.from_numpy(buf.obs[:n]).to(dev)
         actions = torch.from_numpy(buf.actions[:n]).to(dev)
         old_log_probs = torch.from_numpy(buf.log_probs[:n]).to(dev)
+        shielded = torch.from_numpy(buf.shielded[:n]).to(dev)
+        any_shielded = bool(buf.shielded[:n].any())
         adv_all = torch.from_numpy(self.advantages(data)).to(dev)
         returns = torch.from_numpy(np.stack([data["returns"], data["cost_returns"]],
                                             axis=1)).to(dev)
@@ -325,20 +335,29 @@ class PPO(Agent):
         for _ in range(cfg.n_epochs):
             # Shuffle the rollout once per epoch; minibatches are then contiguous slices.
             order = torch.from_numpy(self.rng.permutation(n)).to(dev)
-            e_obs, e_actions, e_old_log_probs, e_adv, e_returns = (
-                t[order] for t in (obs, actions, old_log_probs, adv_all, returns))
+            e_obs, e_actions, e_old_log_probs, e_adv, e_returns, e_shielded = (
+                t[order] for t in (obs, actions, old_log_probs, adv_all, returns, shielded))
             for start in range(0, n, cfg.batch_size):
                 mb = slice(start, start + cfg.batch_size)
                 batch_obs = e_obs[mb]
                 d = self.net.dist(batch_obs)
                 log_probs = self.net.log_prob(d, e_actions[mb])
-                log_ratio = log_probs - e_old_log_probs[mb]
+                # A shielded action can be far in the policy's tail, its ratio past float32's
+                # range (exp(89) is inf, and inf × 0 a NaN gradient); on-policy ratios never
+                # come near the cap, so it changes nothing for them.
+                log_ratio = (log_probs - e_old_log_probs[mb]).clamp(max=MAX_LOG_RATIO)
                 ratio = log_ratio.exp()
                 adv = e_adv[mb]
                 if cfg.normalize_advantage and len(adv) > 1:
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
                 surrogate = torch.min(ratio * adv,
                                       ratio.clamp(1 - cfg.clip_range, 1 + cfg.clip_range) * adv)
+                if any_shielded:
+                    # Dual clip (Ye et al. 2020) on the shielded, off-policy samples: with a
+                    # negative advantage the clipped objective is unbounded in the ratio, and
+                    # one improbable takeover would outweigh the rollout.
+                    bounded = torch.maximum(surrogate, SHIELDED_DUAL_CLIP * adv)
+                    surrogate = torch.where(e_shielded[mb] & (adv < 0), bounded, surrogate)
                 policy_loss = -surrogate.mean()
                 v = self.net.value(batch_obs)
                 value_losses = ((v - e_returns[mb]) ** 2).mean(0)
