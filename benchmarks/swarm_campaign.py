@@ -14,6 +14,10 @@ one goes on from its ``resume.pt`` (``safedrl train --resume``), a certification
     python benchmarks/swarm_campaign.py --stage train --only ppo-shared,ppo-central --jobs 1
     python benchmarks/swarm_campaign.py --stage certify
     python benchmarks/swarm_campaign.py --stage train --only td3-vehicle-500k --jobs 1
+    python benchmarks/swarm_campaign.py --only td3-position-400k,ppo-position-3m
+
+The position-reference variants (``--env-set action_mode=position``) are certified in a
+comparison of their own, next to the rule controller (the MPC commands motors only).
 
 Runs go under ``runs/swarm_campaign/`` (git-ignored); the certification tables are copied to
 ``benchmarks/results/swarm/``. docs/swarm.md gives the numbers with the machine.
@@ -38,6 +42,7 @@ ROOT = Path("runs/swarm_campaign")
 RESULTS = Path("benchmarks/results/swarm")
 ENVS = 8
 NORMALISED = ("normalize_obs=true", "normalize_reward=true")
+POSITION = ("action_mode=position",)
 
 
 @dataclass(frozen=True)
@@ -47,6 +52,8 @@ class Variant:
     steps: int
     settings: tuple[str, ...] = ()
     seeds: tuple[int, ...] = (0,)
+    env_settings: tuple[str, ...] = ()  # --env-set of the run and of its certification
+    eval_every: int | None = None  # None: safedrl train's default (a twentieth of the budget)
 
 
 VARIANTS = (
@@ -69,6 +76,25 @@ VARIANTS = (
     Variant("td3-vehicle-500k", "td3", 500_000,
             ("policy_blocks=3", "vehicle_rewards=true", "train_freq=8", "gradient_steps=2"),
             seeds=(0, 1)),
+    # A residual on the rule controller's motor commands (docs/agents.md "Residual policies"):
+    # the agent starts where the rule flies and learns corrections.
+    Variant("td3-residual-200k", "td3", 200_000,
+            ("policy_blocks=3", "train_freq=8", "gradient_steps=2", "residual=rule"),
+            eval_every=25_000),
+    Variant("safeguard-residual-500k", "safeguard", 500_000,
+            (*NORMALISED, "policy_blocks=3", "residual=rule"), eval_every=25_000),
+    # Position references (action_mode=position): each vehicle's PID, in the env, flies the
+    # offset the policy commands, as gym-pybullet-drones' ActionType.PID does.
+    Variant("td3-position-400k", "td3", 400_000,
+            ("policy_blocks=3", "train_freq=8", "gradient_steps=2"), eval_every=25_000,
+            env_settings=POSITION),
+    Variant("ppo-position-3m", "ppo", 3_000_000, (*NORMALISED, "policy_blocks=3"),
+            eval_every=100_000, env_settings=POSITION),
+    # Behind the rule controller's shield, which in position mode commands the same PIDs the
+    # agent does, so a takeover does not restart a vehicle's loops.
+    Variant("safeguard-shield-position-1m", "safeguard", 1_000_000,
+            (*NORMALISED, "policy_blocks=3", "shield=rule"), eval_every=50_000,
+            env_settings=POSITION),
 )
 
 
@@ -84,30 +110,45 @@ def train_one(variant: Variant, seed: int) -> str:
             "--seed", str(seed)]
     for value in variant.settings:
         args += ["--set", value]
+    for value in variant.env_settings:
+        args += ["--env-set", value]
+    if variant.eval_every is not None:
+        args += ["--eval-every", str(variant.eval_every)]
     code, wall = train_resumably(folder, args, folder.parent / f"seed{seed}.log")
     return f"{variant.label} seed {seed}: exit {code}, {wall / 60:.1f} min"
 
 
-def certify(variants: list[Variant], episodes: int, eval_envs: int) -> str:
-    out = ROOT / "certify"
-    deciders = ["rule", "mpc"]
-    for v in variants:
-        for seed in v.seeds:
-            if finished(run_dir(v, seed)):
-                deciders.append(f"{v.agent}:{run_dir(v, seed) / 'checkpoint.pt'}")
-    if out.exists():
-        shutil.rmtree(out)  # the deciders may have changed: certify them all again
-    start = time.perf_counter()
-    cmd = [sys.executable, "-m", "safedrl.cli", "compare", "swarm", "--deciders",
-           ",".join(deciders), "--episodes", str(episodes), "--eval-envs", str(eval_envs),
-           "--out", str(out)]
-    code = subprocess.call(cmd)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    for name in ("compare.md", "compare.json"):
-        if (out / name).is_file():
-            shutil.copy(out / name, RESULTS / f"campaign-{name}")
-    return f"certified {len(deciders)} deciders: exit {code}, " \
-           f"{(time.perf_counter() - start) / 60:.1f} min"
+def certify(variants: list[Variant], episodes: int, eval_envs: int,
+            name: str = "campaign") -> list[str]:
+    """One comparison per action mode, on the same seeded episodes: the motor-command agents
+    next to the rule controller and the MPC, the position-reference ones next to the rule
+    controller (the MPC commands motors only; its row is the first comparison's)."""
+    lines = []
+    for env_settings in dict.fromkeys(v.env_settings for v in variants):
+        position = "action_mode=position" in env_settings
+        table = f"{name}-position" if position else name
+        out = ROOT / (f"certify-{table}")
+        deciders = ["rule"] if position else ["rule", "mpc"]
+        for v in variants:
+            for seed in v.seeds:
+                if v.env_settings == env_settings and finished(run_dir(v, seed)):
+                    deciders.append(f"{v.agent}:{run_dir(v, seed) / 'checkpoint.pt'}")
+        if out.exists():
+            shutil.rmtree(out)  # the deciders may have changed: certify them all again
+        start = time.perf_counter()
+        cmd = [sys.executable, "-m", "safedrl.cli", "compare", "swarm", "--deciders",
+               ",".join(deciders), "--episodes", str(episodes), "--eval-envs", str(eval_envs),
+               "--out", str(out)]
+        for value in env_settings:
+            cmd += ["--env-set", value]
+        code = subprocess.call(cmd)
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        for suffix in ("md", "json"):
+            if (out / f"compare.{suffix}").is_file():
+                shutil.copy(out / f"compare.{suffix}", RESULTS / f"{table}-compare.{suffix}")
+        lines.append(f"{table}: certified {len(deciders)} deciders: exit {code}, "
+                     f"{(time.perf_counter() - start) / 60:.1f} min")
+    return lines
 
 
 def main() -> int:
@@ -118,6 +159,10 @@ def main() -> int:
     parser.add_argument("--jobs", type=int, default=2, help="training runs at once")
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--eval-envs", type=int, default=2)
+    parser.add_argument("--name", default="campaign",
+                        help="the certification tables' name in benchmarks/results/swarm/ "
+                        "(NAME-compare.md, NAME-position-compare.md); give another for a subset "
+                        "of the variants, so the full campaign's tables stay")
     args = parser.parse_args()
     wanted = args.only.split(",") if args.only else [v.label for v in VARIANTS]
     unknown = set(wanted) - {v.label for v in VARIANTS}
@@ -130,7 +175,8 @@ def main() -> int:
             for line in pool.map(lambda job: train_one(*job), todo):
                 print(line, flush=True)
     if args.stage in ("certify", "all"):
-        print(certify(variants, args.episodes, args.eval_envs), flush=True)
+        for line in certify(variants, args.episodes, args.eval_envs, args.name):
+            print(line, flush=True)
     return 0
 
 
