@@ -8,13 +8,13 @@ the critic sees everything), both with PPO's observation and reward normalisatio
 drone needed (docs/agents.md).
 
 Resumable as ``benchmarks/batched_highway_campaign.py`` is: a finished run is kept, a stopped
-one goes on from its ``resume.pt`` (``safedrl train --resume``), a certification whose
-``compare.json`` exists is kept.
+one goes on from its ``resume.pt`` (``safedrl train --resume``). The certification stage
+evaluates every finished run again (the set of deciders may have changed).
 
     python benchmarks/swarm_campaign.py --stage train --only ppo-shared,ppo-central --jobs 1
     python benchmarks/swarm_campaign.py --stage certify
     python benchmarks/swarm_campaign.py --stage train --only td3-vehicle-500k --jobs 1
-    python benchmarks/swarm_campaign.py --only td3-position-400k,ppo-position-3m
+    python benchmarks/swarm_campaign.py --only td3-position-400k,ppo-position-3m --name position-runs
 
 The position-reference variants (``--env-set action_mode=position``) are certified in a
 comparison of their own, next to the rule controller (the MPC commands motors only).
@@ -118,6 +118,11 @@ def train_one(variant: Variant, seed: int) -> str:
     return f"{variant.label} seed {seed}: exit {code}, {wall / 60:.1f} min"
 
 
+def _suffix(env_setting: str) -> str:
+    """A certification table's name part for one --env-set (``position`` for position mode)."""
+    return "position" if env_setting == "action_mode=position" else env_setting.replace("=", "-")
+
+
 def certify(variants: list[Variant], episodes: int, eval_envs: int,
             name: str = "campaign") -> list[str]:
     """One comparison per action mode, on the same seeded episodes: the motor-command agents
@@ -126,7 +131,7 @@ def certify(variants: list[Variant], episodes: int, eval_envs: int,
     lines = []
     for env_settings in dict.fromkeys(v.env_settings for v in variants):
         position = "action_mode=position" in env_settings
-        table = f"{name}-position" if position else name
+        table = "-".join([name, *(_suffix(setting) for setting in env_settings)])
         out = ROOT / (f"certify-{table}")
         deciders = ["rule"] if position else ["rule", "mpc"]
         for v in variants:

@@ -103,7 +103,10 @@ class SwarmRuleController:
         for i, pid in enumerate(self.pids):
             own = obs[i * self.per_vehicle:(i + 1) * self.per_vehicle]
             if self.reference is not None:
-                commands.append(np.clip(self._shaped_error(own) / self.reference, -1.0, 1.0))
+                # Shrunk as a vector, not clipped per axis, so that a reference_range below
+                # the carrot keeps the carrot's direction.
+                command = self._shaped_error(own) / self.reference
+                commands.append(command / max(1.0, float(np.abs(command).max())))
                 continue
             view = own[:PER_VEHICLE_STATE].copy()
             view[0:3] = self._shaped_error(own)

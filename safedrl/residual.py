@@ -10,7 +10,8 @@ the wrapper does not report the composed command as ``info["executed_action"]`` 
 convention), so the learner's action and the env's stay in one space.
 
 The base controller is part of the deployed decider: evaluations and ``compare`` run it too
-(:mod:`safedrl.deployment`), and its decision time counts in the decider's.
+(:mod:`safedrl.deployment`). It runs inside the env's step, so an evaluation's decision time
+(the agent's ``act``) does not include it.
 """
 
 from __future__ import annotations
@@ -39,15 +40,13 @@ def check_residual(cfg: Any) -> None:
 
 
 def residual_problem(config: Any, action_space: gym.Space) -> str:
-    """Why ``config``'s residual cannot run on ``action_space`` (or with its shield), or ""."""
+    """Why ``config``'s residual cannot run on ``action_space``, or "" (a residual with a shield
+    is refused by the config itself)."""
     name = residual_name(config)
     if not name:
         return ""
     if not isinstance(action_space, gym.spaces.Box):
         return f"residual={name!r} adds to a Box action; this env's actions are {action_space}"
-    if getattr(config, "shield", "none") != "none":
-        # The shield's backup would act in the env's space and the learner in the residual's.
-        return "residual and shield cannot be combined: choose one"
     return ""
 
 

@@ -17,6 +17,7 @@ from safedrl.agents import AGENTS
 from safedrl.config import apply_overrides
 from safedrl.deployment import deployed_controllers
 from safedrl.errors import UsageError
+from safedrl.residual import residual_problem
 from safedrl.training import build_config
 
 if TYPE_CHECKING:
@@ -34,6 +35,7 @@ def check_runnable(defn: StudyDef) -> None:
     base = build_config(defn.agent, defn.fixed)
     what = f"{defn.agent} config"
     controllers = set(deployed_controllers(base))
+    configs = [base]  # the ones whose residual is checked against the env's action space
     works: set[tuple[str, str]] = set()
     failed: list[tuple[dict[str, Any], UsageError]] = []
     for point in _points(defn.space):
@@ -49,10 +51,12 @@ def check_runnable(defn: StudyDef) -> None:
             continue
         works |= {(k, repr(v)) for k, v in point.items()}
         controllers.update(deployed_controllers(config))
+        if getattr(config, "residual", "none") != getattr(base, "residual", "none"):
+            configs.append(config)
     for point, exc in failed:
         if any((k, repr(v)) not in works for k, v in point.items()) or not point:
             raise _at(defn, point, exc)
-    _check_env(defn, controllers)
+    _check_env(defn, controllers, configs)
 
 
 def _at(defn: StudyDef, point: dict[str, Any], exc: UsageError) -> UsageError:
@@ -86,7 +90,7 @@ def _points(space: tuple[Param, ...]) -> Iterator[dict[str, Any]]:
             yield {**first, name: v}
 
 
-def _check_env(defn: StudyDef, controllers: set[str]) -> None:
+def _check_env(defn: StudyDef, controllers: set[str], configs: list[Any]) -> None:
     from envs import resolve_env_id
     from safedrl.app.bind import env_maker, make_controller
 
@@ -100,6 +104,8 @@ def _check_env(defn: StudyDef, controllers: set[str]) -> None:
         raise UsageError(f"cannot make env {defn.env!r}: {first}") from None
     try:
         problem = AGENTS[defn.agent].unsupported(env.observation_space, env.action_space)
+        for config in configs:
+            problem = problem or residual_problem(config, env.action_space)
         if problem:
             raise UsageError(f"study file {str(defn.path)!r}: {problem} (env {defn.env})")
         env_id = resolve_env_id(defn.env, defn.imports)

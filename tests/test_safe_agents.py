@@ -271,12 +271,15 @@ def test_improbable_shielded_steps_leave_the_update_finite_and_bounded(monkeypat
     agent, logs = _update_after_improbable_takeovers(monkeypatch)
     assert all(torch.isfinite(p).all() for p in agent.net.parameters())
     # The dual clip bounds each shielded sample's objective by 3|A| (|A| of a few units after
-    # normalisation); without it the capped ratio e^20 makes the loss about 10^8.
+    # normalisation); without it the capped ratio e^20 makes the loss about 5·10^7.
     assert abs(logs["policy_loss"]) < 10.0
-    _, unbounded = _update_after_improbable_takeovers(monkeypatch, dual_clip=math.inf)
+    with monkeypatch.context() as patch:
+        _, unbounded = _update_after_improbable_takeovers(patch, dual_clip=math.inf)
     assert abs(unbounded["policy_loss"]) > 1e6
-    # Without the cap on the log-ratio, inf × a zero gradient is NaN: the case the cap is for.
-    broken, _ = _update_after_improbable_takeovers(monkeypatch, max_log_ratio=math.inf)
+    # Without the cap on the log-ratio (the dual clip as shipped), inf × a zero gradient is
+    # NaN: the case the cap is for.
+    with monkeypatch.context() as patch:
+        broken, _ = _update_after_improbable_takeovers(patch, max_log_ratio=math.inf)
     assert not all(torch.isfinite(p).all() for p in broken.net.parameters())
 
 

@@ -234,3 +234,25 @@ def test_the_mpc_refuses_position_mode_in_one_line():
             make_controller("mpc", "safedrl/Swarm-v0", env)
     finally:
         env.close()
+
+
+def test_a_short_reference_range_keeps_the_rule_controllers_heading():
+    from controllers import make_controller
+
+    env = make_env("swarm", options={"action_mode": "position", "reference_range": "0.3"})
+    try:
+        rule = make_controller("rule", "safedrl/Swarm-v0", env)
+        obs, _ = env.reset(seed=2)
+        rule.reset()
+        command = rule.act(obs).reshape(3, 3)
+        per = rule.per_vehicle
+        assert np.abs(command).max() <= 1.0
+        shrunk = 0
+        for i in range(3):
+            carrot = rule._shaped_error(np.asarray(obs[i * per:(i + 1) * per], np.float64))
+            shrunk += np.abs(carrot).max() > 0.3  # longer than the range on some axis
+            np.testing.assert_allclose(command[i] / np.linalg.norm(command[i]),
+                                       carrot / np.linalg.norm(carrot), atol=1e-6)
+        assert shrunk  # the case the scaling is for happened
+    finally:
+        env.close()

@@ -378,9 +378,12 @@ class PPO(Agent):
                     stats["value_loss"] += float(value_losses[0])
                     stats["cost_value_loss"] += float(value_losses[1])
                     stats["entropy"] += float(entropy)
-                    stats["approx_kl"] += float(((ratio - 1) - log_ratio).mean())
-                    stats["clip_fraction"] += float(((ratio - 1).abs() > cfg.clip_range)
-                                                    .float().mean())
+                    kl, clipped = (ratio - 1) - log_ratio, (ratio - 1).abs() > cfg.clip_range
+                    own = ~e_shielded[mb]
+                    if any_shielded and bool(own.any()):  # of the policy's own samples: a
+                        kl, clipped = kl[own], clipped[own]  # capped takeover would swamp them
+                    stats["approx_kl"] += float(kl.mean())
+                    stats["clip_fraction"] += float(clipped.float().mean())
                 batches += 1
         self.updates += 1
         logs = {k: v / batches for k, v in stats.items()}

@@ -87,6 +87,9 @@ class SafeguardConfig(PPOConfig):
         check(min(self.pid_kp, self.pid_ki, self.pid_kd) >= 0, "PID gains must be >= 0")
         check(self.max_multiplier >= 0, "max_multiplier must be >= 0")
         check(bool(self.shield.strip()), "shield must be 'none' or a controller name")
+        # The shield's backup would act in the env's space and the learner in the residual's.
+        check(self.shield == "none" or self.residual == "none",
+              "residual and shield cannot be combined: choose one")
         check_constraint(self)
 
 

@@ -1,5 +1,5 @@
-"""The one place where the core's env and backup makers are bound to the worlds and
-controllers: every caller that needs aliases and shields gets them from here."""
+"""The one place where the core's env and controller makers are bound to the worlds and
+controllers: every caller that needs aliases, shields and residuals gets them from here."""
 
 from __future__ import annotations
 

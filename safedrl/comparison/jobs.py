@@ -53,7 +53,7 @@ class TrainJob:
 @dataclass(frozen=True)
 class AgentOnEnv:
     """Builds, in an evaluation's worker process, a trained agent (from its tensors) on an env
-    of its run, behind the shield its config asks for (:mod:`safedrl.parallel_evaluation`)."""
+    of its run, deployed as its config asks (shield, residual; :mod:`safedrl.parallel_evaluation`)."""
 
     spec: RunSpec
     state: dict[str, Any]
