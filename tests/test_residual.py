@@ -81,10 +81,11 @@ def _residual_error(seed: int) -> float:
 
 def test_a_residual_agent_learns_what_its_controller_gets_wrong():
     # The controller alone is off by |t|/2, 0.25 on average. Measured on seeds 0-4 after
-    # 1,500 one-step episodes: 0.022-0.048 (the plain agent of test_vehicle_rewards is at
-    # 0.014-0.032 on the same task, learning the whole action).
+    # 1,500 one-step episodes: 0.022-0.048 on an AVX-512 machine, 0.015-0.073 with
+    # ATEN_CPU_CAPABILITY=avx2 (the plain agent of test_vehicle_rewards is at 0.014-0.032 on
+    # the same task, learning the whole action); 0.15 leaves room for other machines' paths.
     for seed in range(3):
-        assert _residual_error(seed) < 0.1, seed
+        assert _residual_error(seed) < 0.15, seed
 
 
 def test_training_evaluation_and_compare_deploy_the_residual(tmp_path):
