@@ -93,7 +93,7 @@ VARIANTS = (
     # Behind the rule controller's shield, which in position mode commands the same PIDs the
     # agent does, so a takeover does not restart a vehicle's loops.
     Variant("safeguard-shield-position-1m", "safeguard", 1_000_000,
-            (*NORMALISED, "policy_blocks=3", "shield=rule"), eval_every=50_000,
+            (*NORMALISED, "policy_blocks=3", "shield=rule"), seeds=(0, 1, 2), eval_every=50_000,
             env_settings=POSITION),
 )
 
