@@ -192,7 +192,11 @@ def trials_table(study: optuna.Study, title: str,
     rows = trial_rows(study, confirmed)
     table = Table(title=title)
     for col in (rows[0] if rows else {"trial": 0}):
-        table.add_column(col, justify="right")
+        if col == "note":  # one line a trial on a terminal; trials.md and the dashboard keep it whole
+            table.add_column(col, justify="left", no_wrap=True, overflow="ellipsis",
+                             max_width=20)
+        else:
+            table.add_column(col, justify="right")
     for r in rows:
         # Escaped: rich would read "E[cost]" as a markup tag and drop it.
         table.add_row(*[escape(_cell(v)) for v in r.values()])
