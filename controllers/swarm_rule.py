@@ -61,11 +61,12 @@ class SwarmRuleController:
         self.neighbours = int(getattr(world, "neighbours", 0))
         self.obstacles = int(getattr(world, "nearest_obstacles", 0))
         self.per_vehicle = PER_VEHICLE_STATE + 6 * self.neighbours + 3 * self.obstacles
-        self.pids = [DronePIDController(world) for _ in range(self.n)]
         # None: motor commands through this controller's PIDs; else the env's PIDs fly the
-        # carrot, given in units of this many metres.
+        # carrot, given in units of this many metres, and this controller needs none.
         self.reference = (float(world.reference_range)
                           if getattr(world, "action_mode", "motors") == "position" else None)
+        self.pids = ([DronePIDController(world) for _ in range(self.n)]
+                     if self.reference is None else [])
 
     def reset(self) -> None:
         for pid in self.pids:
@@ -100,17 +101,18 @@ class SwarmRuleController:
     def act(self, obs: Any, explore: bool = False) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float64)
         commands = []
-        for i, pid in enumerate(self.pids):
+        for i in range(self.n):
             own = obs[i * self.per_vehicle:(i + 1) * self.per_vehicle]
+            carrot = self._shaped_error(own)
             if self.reference is not None:
                 # Shrunk as a vector, not clipped per axis, so that a reference_range below
                 # the carrot keeps the carrot's direction.
-                command = self._shaped_error(own) / self.reference
+                command = carrot / self.reference
                 commands.append(command / max(1.0, float(np.abs(command).max())))
-                continue
-            view = own[:PER_VEHICLE_STATE].copy()
-            view[0:3] = self._shaped_error(own)
-            commands.append(pid.act(view))
+            else:
+                view = own[:PER_VEHICLE_STATE].copy()
+                view[0:3] = carrot
+                commands.append(self.pids[i].act(view))
         return np.concatenate(commands).astype(np.float32)
 
 

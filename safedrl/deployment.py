@@ -28,6 +28,14 @@ def deployed_controllers(config: Any) -> tuple[str, ...]:
     return tuple(name for name in (residual_name(config), shield_name(config)) if name)
 
 
+def deployment_label(config: Any) -> str:
+    """What ``config`` deploys beside the agent, as its settings read (for messages):
+    ``residual='rule' and shield='mpc'``, or ""."""
+    return " and ".join(f"{field}={name!r}" for field, name in
+                        (("residual", residual_name(config)), ("shield", shield_name(config)))
+                        if name)
+
+
 def deploy(env: gym.Env, config: Any, env_id: str, maker: ControllerMaker) -> gym.Env:
     """``env`` as an agent with ``config`` acts on it."""
     residual = residual_name(config)

@@ -43,7 +43,7 @@ from safedrl.agents import AGENTS, Agent
 from safedrl.agents.base import blocks_problem, device_problem, size_problem
 from safedrl.checkpoint import save_atomically, save_checkpoint
 from safedrl.config import apply_overrides, config_to_dict
-from safedrl.deployment import ControllerMaker, deploy, deployed_controllers
+from safedrl.deployment import ControllerMaker, deploy, deployed_controllers, deployment_label
 from safedrl.errors import DiskFull, UsageError, is_disk_full
 from safedrl.evaluation import evaluate
 from safedrl.json_io import to_json, write_json
@@ -275,8 +275,7 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
     if envs_problem:
         raise UsageError(envs_problem)
     controllers = deployed_controllers(config)
-    wrappers = " and ".join(f"{field}={getattr(config, field)!r}" for field in
-                            ("residual", "shield") if getattr(config, field, "none") != "none")
+    wrappers = deployment_label(config)
     if controllers and controller_maker is None:
         raise UsageError(f"{wrappers} needs a controller, and this caller gives none "
                          "(safedrl.app.prepare_run does)")

@@ -379,9 +379,10 @@ class PPO(Agent):
                     stats["cost_value_loss"] += float(value_losses[1])
                     stats["entropy"] += float(entropy)
                     kl, clipped = (ratio - 1) - log_ratio, (ratio - 1).abs() > cfg.clip_range
-                    own = ~e_shielded[mb]
-                    if any_shielded and bool(own.any()):  # of the policy's own samples: a
-                        kl, clipped = kl[own], clipped[own]  # capped takeover would swamp them
+                    if any_shielded:  # of the policy's own samples: a capped takeover's
+                        own = ~e_shielded[mb]  # ratio would swamp them
+                        if bool(own.any()):
+                            kl, clipped = kl[own], clipped[own]
                     stats["approx_kl"] += float(kl.mean())
                     stats["clip_fraction"] += float(clipped.float().mean())
                 batches += 1
