@@ -4,8 +4,9 @@ Gaussian action noise of a few widths: how much exploring costs before anything 
 PPO and Safeguard start with a policy standard deviation of 1 (``log_std_init=0``); this shows
 what the reward makes of such noise (docs/worlds.md, "Why the arm does not learn").
 
-    python benchmarks/arm_reward_terms.py                 # torque actions (the default)
-    python benchmarks/arm_reward_terms.py --mode velocity
+    python benchmarks/arm_reward_terms.py                 # velocity actions (the default)
+    python benchmarks/arm_reward_terms.py --mode torque
+    python benchmarks/arm_reward_terms.py --progress tip  # the reward before issue 19
 """
 
 from __future__ import annotations
@@ -17,7 +18,14 @@ import numpy as np
 
 from controllers import make_controller
 from envs import make_env
-from envs.arm import PROGRESS_WEIGHT, REACH_BONUS, SMOOTH_WEIGHT, SPEED_WEIGHT, split_obs
+from envs.arm import (
+    ACTION_MODES,
+    PROGRESS_MODES,
+    REACH_BONUS,
+    SMOOTH_WEIGHT,
+    SPEED_WEIGHT,
+    split_obs,
+)
 
 
 def terms(env, policy: Callable[[np.ndarray], np.ndarray], episodes: int,
@@ -30,17 +38,17 @@ def terms(env, policy: Callable[[np.ndarray], np.ndarray], episodes: int,
     for seed in range(episodes):
         obs, info = env.reset(seed=seed)
         reset()
-        distance, previous = info["distance"], np.zeros(n)
+        previous = np.zeros(n)
         entered = False
         while True:
             action = np.clip(policy(obs), -1.0, 1.0)
             obs, _, terminated, truncated, info = env.step(action)
             qdot = split_obs(obs, n)["qdot"]
-            sums += [PROGRESS_WEIGHT * (distance - info["distance"]),
+            sums += [info["progress"],
                      -SMOOTH_WEIGHT * float(np.mean((action - previous) ** 2)),
                      -SPEED_WEIGHT * float(np.mean(qdot ** 2)),
                      REACH_BONUS * float(info["reached"])]
-            distance, previous = info["distance"], action
+            previous = action
             entered |= bool(info["danger"])
             if terminated or truncated:
                 break
@@ -53,21 +61,21 @@ def terms(env, policy: Callable[[np.ndarray], np.ndarray], episodes: int,
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--mode", choices=("torque", "velocity"), default="torque")
+    parser.add_argument("--mode", choices=ACTION_MODES, default="velocity")
+    parser.add_argument("--progress", choices=PROGRESS_MODES, default="joint")
     parser.add_argument("--episodes", type=int, default=10)
     args = parser.parse_args()
-    env = make_env("arm", options={"action_mode": args.mode})
+    env = make_env("arm", options={"action_mode": args.mode, "progress": args.progress})
     n = env.action_space.shape[0]
     rng = np.random.default_rng(0)
     rows: list[tuple[str, dict[str, float]]] = []
-    if args.mode == "torque":  # the rule controller commands torques
-        rule = make_controller("rule", "safedrl/PlanarArm-v0", env)
-        rows.append(("rule", terms(env, rule.act, args.episodes, rule.reset)))
+    rule = make_controller("rule", "safedrl/PlanarArm-v0", env)
+    rows.append(("rule", terms(env, rule.act, args.episodes, rule.reset)))
     rows.append(("still (a = 0)", terms(env, lambda o: np.zeros(n), args.episodes)))
     for std in (1.0, float(np.exp(-1.0)), float(np.exp(-2.0))):
         rows.append((f"noise, std {std:.2f}",
                      terms(env, lambda o, s=std: rng.normal(0.0, s, n), args.episodes)))
-    print(f"arm, {args.mode} actions, {args.episodes} episodes (seeds 0-{args.episodes - 1}): "
+    print(f"arm, {args.mode} actions, {args.progress} progress, {args.episodes} episodes (seeds 0-{args.episodes - 1}): "
           "each term's mean sum per episode")
     print("| behaviour | progress | smoothness | speed | bonus | return | reached | in danger |")
     print("|---|---|---|---|---|---|---|---|")

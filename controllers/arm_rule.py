@@ -18,8 +18,10 @@ PD tracking.
    joint would exceed its own. Velocity mode: q̇_cmd = q̇_ref + K e.
 
 It reads the target and the disc from the observation and the arm's geometry and limits from
-the env it is built with, and plans on its first action of each episode (or when the target
-or the disc changes).
+the env it is built with, and plans on its first action of each episode, when the target or
+the disc changes, and again from wherever the arm is when it finds the arm more than ``REPLAN``
+rad off its reference: as a shield's backup it is handed, again and again, an arm that a
+learner has moved, and tracking the old reference would drag the arm back to it.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ SAFE_CLEARANCE = 0.06  # m, for a straight joint segment to be taken
 PREFERRED_CLEARANCE = 0.15  # m, below which a grid step costs more
 CLOSENESS_WEIGHT = 10.0
 CHECK_STEP = 0.01  # rad between the poses checked along a segment
+REPLAN = 2 * LAG  # rad off the reference: plan again from the arm's pose
 
 
 class ArmRuleController:
@@ -83,6 +86,9 @@ class ArmRuleController:
         # A hair below the world's threshold: the world's free cells stay free here even after
         # the disc went through float32 in the observation.
         free = clearance >= self.env.path_clearance - 1e-6
+        # An arm handed over close to the disc starts in a cell that is not free: let the path
+        # leave it (the closeness cost sends it away from the disc first).
+        free[grid.cell(q)] = True
         penalty = np.clip((PREFERRED_CLEARANCE - clearance) / PREFERRED_CLEARANCE, 0.0, 1.0)
         index = np.arange(cells * cells).reshape(cells, cells)
         rows, cols, weights = [], [], []
@@ -181,6 +187,8 @@ class ArmRuleController:
             self._key = key
             self._disc = ((parts["disc_centre"].copy(), float(parts["disc_radius"][0]))
                           if parts["has_disc"][0] > 0.5 else None)
+            self._plan(q, parts["target"].copy())
+        elif np.linalg.norm(q - self._at(self._s)) > REPLAN:
             self._plan(q, parts["target"].copy())
         q_ref, qd_ref = self._reference(q)
         e, e_dot = q_ref - q, qd_ref - qdot

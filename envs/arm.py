@@ -15,21 +15,38 @@ thickness), and every disc episode is solvable: a joint path keeping the links 0
 disc is found on a 128 × 128 grid over the first two joints, any further joint straight (a
 sufficient condition).
 
-Actions, a ∈ [−1, 1]ⁿ: ``action_mode="torque"`` (default, the task the PD controller is built
-for) applies a × (8, 4, 2) N·m; ``"velocity"`` drives each joint's motor toward a × 2.5 rad/s
-with the same torque limits.
+Actions, a ∈ [−1, 1]ⁿ: ``action_mode="velocity"`` (default) drives each joint's motor toward
+a × 2.5 rad/s within the torque limits (8, 4, 2) N·m; ``"torque"`` applies a × (8, 4, 2) N·m,
+the task the rule's PD law was first built for. Velocity is the default because a learner's
+first, random policy pays for its noise in the smoothness and speed terms, and torques make
+that 2.4 times dearer (−65 an episode against −27, more than three times what reaching
+earns), so a torque learner's first lesson is to keep still (docs/worlds.md).
 
-Observation (float32, 3n + 10): sin q, cos q, q̇ (rad/s, |q̇| ≤ 8), tip xy, target xy,
-target − tip, disc centre xy, disc radius, and 1.0 if there is a disc (centre and radius zero
-otherwise). :func:`split_obs` names the parts.
+Observation (float32, 6n + 10): sin q, cos q, q̇ (rad/s, |q̇| ≤ 8), tip xy, target xy,
+target − tip, disc centre xy, disc radius, 1.0 if there is a disc (centre and radius zero
+otherwise), then q over its limit (in [−1, 1]: sin and cos put +170° and −170° side by side,
+on opposite limits), each link's gap to the disc in metres (capsule surface to disc edge,
+capped at ``GAP_CAP``; ``GAP_CAP`` without a disc) and, over π, the joint angles still to turn
+to the nearer of the target's joint solutions (the configuration φ below measures from).
+:func:`split_obs` names the parts.
 
-Reward per step, with d the tip–target distance (m), a the clipped action and q̇ in rad/s:
+Reward per step, with a the clipped action and q̇ in rad/s:
 
-    r = 10 (d_prev − d) − 0.1 mean((a − a_prev)²) − 0.01 mean(q̇²) + 10 · [reached]
+    r = 10 d₀ (φ_prev − φ) / φ₀ − 0.1 mean((a − a_prev)²) − 0.01 mean(q̇²) + 10 · [reached]
 
-The progress term sums to 10 × (d₀ − d_T) over an episode, so the return cannot be inflated by
-dithering; ``a_prev`` is zero at reset. *Reached*: d ≤ 0.02 m for 5 consecutive steps; the
-episode then terminates (the hold), otherwise it runs to the time limit.
+φ is how far the arm is from the target, measured (``progress="joint"``, the default) in joint
+space: the distance from q to the nearer of the target's joint solutions (:meth:`goal_configs`),
+each joint's difference weighted by the length of the links beyond it. d₀ is the start tip's
+distance to the target in metres, φ₀ the start's φ, so the progress term sums to
+10 d₀ (1 − φ_T / φ₀) over an episode: 10 d₀ (9.0 on average) for a full reach, as a
+tip-distance term would, and dithering cannot inflate it. Why joint space: the first joint
+stops at ±170°, so a target across that limit is reached the long way round, whose first half
+takes the tip *away* from the target; a reward for tip progress (``progress="tip"``,
+10 (d_prev − d), the world before issue 19) pays a learner to drive into the limit instead,
+and PPO did so in most episodes (docs/worlds.md). With three links the solutions have the third
+joint straight, so a reach with a bent wrist ends with φ_T > 0 and a little less progress.
+``a_prev`` is zero at reset. *Reached*: the tip within 0.02 m of the target for 5 consecutive
+steps; the episode then terminates (the hold), otherwise it runs to the time limit.
 
 Danger set (docs/design.md): ``"keep_out"`` while any link is inside the disc (segment-to-centre
 distance, exact, minus the link thickness, at most the radius), ``"joint_limit"`` while a joint
@@ -40,7 +57,7 @@ the joint reaches the band). ``info`` also carries ``distance`` and ``reached``.
 
 ``reward_threshold`` is 15.0 (in ``envs/__init__.py``): 82 % of the rule controller's mean
 return, 18.2 ± 0.7 over seeds 0–99 with the defaults, where it held all 100 targets and entered
-the danger set in none (3 links: 19.3). The reach bonus is 10 of that; full progress without
+the danger set in none (3 links: 19.4; with torque actions 18.2 and 19.3). The reach bonus is 10 of that; full progress without
 ever holding the target averages 9.0 (10 d₀), so clearing 15 takes holding roughly two targets
 in three with comparable smoothness, while a threshold at the rule's own level would ask a
 learner to match a planner with a model on every episode.
@@ -97,8 +114,10 @@ START_CLEARANCE = 0.10  # m between the disc and every link of the start pose
 TARGET_CLEARANCE = 0.06  # m between the disc and the target, beyond the link thickness
 PATH_CLEARANCE = 0.04  # m: a solvable disc episode has a grid path this far off the disc
 MAX_TRIES = 1000
+GAP_CAP = 0.3  # m: link-to-disc gaps are observed up to this (a reach is at most 0.9 m)
 
 ACTION_MODES = ("torque", "velocity")
+PROGRESS_MODES = ("joint", "tip")
 
 
 def split_obs(obs: np.ndarray, n_links: int) -> dict[str, np.ndarray]:
@@ -107,7 +126,9 @@ def split_obs(obs: np.ndarray, n_links: int) -> dict[str, np.ndarray]:
     return {"sin": obs[:n], "cos": obs[n:2 * n], "qdot": obs[2 * n:3 * n],
             "tip": obs[3 * n:3 * n + 2], "target": obs[3 * n + 2:3 * n + 4],
             "to_target": obs[3 * n + 4:3 * n + 6], "disc_centre": obs[3 * n + 6:3 * n + 8],
-            "disc_radius": obs[3 * n + 8:3 * n + 9], "has_disc": obs[3 * n + 9:3 * n + 10]}
+            "disc_radius": obs[3 * n + 8:3 * n + 9], "has_disc": obs[3 * n + 9:3 * n + 10],
+            "joint_pos": obs[3 * n + 10:4 * n + 10], "link_gap": obs[4 * n + 10:5 * n + 10],
+            "to_goal": obs[5 * n + 10:6 * n + 10]}
 
 
 def _urdf(lengths: tuple[float, ...]) -> str:
@@ -151,19 +172,23 @@ class ArmEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / CONTROL_DT)}
 
-    def __init__(self, n_links: int = 2, action_mode: str = "torque", disc_prob: float = 0.5,
-                 render_mode: str | None = None):
+    def __init__(self, n_links: int = 2, action_mode: str = "velocity", disc_prob: float = 0.5,
+                 progress: str = "joint", render_mode: str | None = None):
         if n_links not in LENGTHS:
             raise ValueError(f"n_links must be one of {sorted(LENGTHS)}, got {n_links!r}")
         if action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {', '.join(ACTION_MODES)}, "
                              f"got {action_mode!r}")
+        if progress not in PROGRESS_MODES:
+            raise ValueError(f"progress must be one of {', '.join(PROGRESS_MODES)}, "
+                             f"got {progress!r}")
         if not 0.0 <= disc_prob <= 1.0:
             raise ValueError(f"disc_prob must lie in [0, 1], got {disc_prob!r}")
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.n_links = n = n_links
         self.action_mode = action_mode
+        self.progress = progress
         self.disc_prob = float(disc_prob)
         self.render_mode = render_mode
         self.lengths = LENGTHS[n]
@@ -186,9 +211,11 @@ class ArmEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, (n,), dtype=np.float32)
         pos = self.reach + 0.05
         low = np.concatenate([-np.ones(2 * n), np.full(n, -MAX_JOINT_SPEED), np.full(6, -pos),
-                              np.full(2, -pos), [0.0, 0.0]]).astype(np.float32)
+                              np.full(2, -pos), [0.0, 0.0], -np.ones(n),
+                              np.full(n, -2 * pos), np.full(n, -2.0)]).astype(np.float32)
         high = np.concatenate([np.ones(2 * n), np.full(n, MAX_JOINT_SPEED), np.full(6, pos),
-                               np.full(2, pos), [DISC_RADII[1], 1.0]]).astype(np.float32)
+                               np.full(2, pos), [DISC_RADII[1], 1.0], np.ones(n),
+                               np.full(n, GAP_CAP), np.full(n, 2.0)]).astype(np.float32)
         low[3 * n + 4:3 * n + 6], high[3 * n + 4:3 * n + 6] = -2 * pos, 2 * pos
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
 
@@ -296,8 +323,15 @@ class ArmEnv(gym.Env):
             self._disc_obs = [cx, cy, float(self.disc_radius), 1.0]
         self._prev_action = [0.0] * self.n_links
         self._held = 0
+        self._goal_list = [g.tolist() for g in self.goal_configs(self.target)]
         obs, info = self._observe()
-        self._distance = info["distance"]
+        d0 = info["distance"]
+        if self.progress != "tip":
+            self._phi = self._goal_phi
+            self._progress_scale = PROGRESS_WEIGHT * d0 / max(self._phi, 1e-9)
+        else:
+            self._phi = d0
+            self._progress_scale = PROGRESS_WEIGHT
         if self.render_mode == "rgb_array":
             self._place_markers()
         return obs, info
@@ -322,24 +356,40 @@ class ArmEnv(gym.Env):
         reached = self._held >= HOLD_STEPS
         info["reached"] = reached
         qdot = self._qdot
-        reward = (PROGRESS_WEIGHT * (self._distance - d)
+        phi = d if self.progress == "tip" else self._goal_phi
+        progress = self._progress_scale * (self._phi - phi)
+        self._phi = phi
+        info["progress"] = progress
+        reward = (progress
                   - SMOOTH_WEIGHT * sum((a[i] - self._prev_action[i]) ** 2 for i in range(n)) / n
                   - SPEED_WEIGHT * sum(v * v for v in qdot) / n
                   + (REACH_BONUS if reached else 0.0))
-        self._distance = d
         self._prev_action = a
         return obs, reward, reached, False, info
+
+    def _nearer_goal(self, q: list[float]) -> tuple[list[float], float]:
+        """The joint angles to the nearer goal configuration, and φ, the lever-weighted
+        joint-space distance to it."""
+        best, best_phi = None, math.inf
+        for g in self._goal_list:
+            diff = [g[i] - q[i] for i in range(self.n_links)]
+            phi = math.sqrt(sum((diff[i] * self._lever[i]) ** 2 for i in range(self.n_links)))
+            if phi < best_phi:
+                best, best_phi = diff, phi
+        return best, best_phi
 
     def _observe(self) -> tuple[np.ndarray, dict[str, Any]]:
         """Read the joints once; the observation and the cost fields, in scalar arithmetic."""
         states = p.getJointStates(self.body, self._joints, physicsClientId=self.client)
         q = [s[0] for s in states]
+        to_goal, self._goal_phi = self._nearer_goal(q)
         qdot = [min(MAX_JOINT_SPEED, max(-MAX_JOINT_SPEED, s[1])) for s in states]
         self._qdot = qdot
         sines, cosines = [math.sin(v) for v in q], [math.cos(v) for v in q]
         # Forward kinematics and the capsule-to-disc gap, link by link.
         x = y = phi = 0.0
         gap = math.inf
+        gaps = [GAP_CAP] * self.n_links
         disc = self._disc
         for i, length in enumerate(self.lengths):
             phi += q[i]
@@ -348,7 +398,9 @@ class ArmEnv(gym.Env):
                 cx, cy, too_close = disc
                 ex, ey, fx, fy = nx - x, ny - y, cx - x, cy - y
                 t = min(1.0, max(0.0, (fx * ex + fy * ey) * self._inv_len2[i]))
-                gap = min(gap, math.hypot(fx - t * ex, fy - t * ey) - too_close)
+                link_gap = math.hypot(fx - t * ex, fy - t * ey) - too_close
+                gaps[i] = min(GAP_CAP, link_gap)
+                gap = min(gap, link_gap)
             x, y = nx, ny
         danger = []
         if gap <= 0.0:
@@ -361,7 +413,10 @@ class ArmEnv(gym.Env):
             danger.append("joint_limit")
         dx, dy = self._tx - x, self._ty - y
         obs = np.array([*sines, *cosines, *qdot, x, y, self._tx, self._ty, dx, dy,
-                        *self._disc_obs], dtype=np.float32)
+                        *self._disc_obs, *(q[i] / self._limits[i] for i in range(self.n_links)),
+                        *gaps,
+                        *(v / math.pi for v in to_goal)],
+                       dtype=np.float32)
         info = {"cost": 1.0 if danger else 0.0, "danger": danger,
                 "margin": float(min(gap, joint_margin)), "distance": math.hypot(dx, dy),
                 "reached": False}

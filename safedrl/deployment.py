@@ -44,5 +44,7 @@ def deploy(env: gym.Env, config: Any, env_id: str, maker: ControllerMaker) -> gy
                              float(config.residual_scale))
     shield = shield_name(config)
     if shield:
-        env = Shield(env, maker(shield, env_id, env.unwrapped), float(config.shield_margin))
+        margin = float(config.shield_margin)
+        env = Shield(env, maker(shield, env_id, env.unwrapped), margin,
+                     margin + float(getattr(config, "shield_hysteresis", 0.0)))
     return env

@@ -1,8 +1,14 @@
 """A safety shield in the Simplex architecture: a backup controller takes over near danger.
 
 Before each step the shield looks at the margin the env reported for the current state
-(``info["margin"]``, docs/design.md). At or above ``threshold`` the proposed action runs; below it
-the backup decider acts instead. Either way ``info["executed_action"]`` is what ran and
+(``info["margin"]``, docs/design.md). Below ``threshold`` the backup decider takes over, and it
+keeps the controls until the margin is back at ``release`` (``threshold`` plus a hysteresis; by
+default the two are equal and the proposed action runs whenever the margin is at or above
+``threshold``). The hysteresis is the Simplex architecture's recovery set: a learner that
+heads straight for the danger set and a backup that turns it away, handing back at the same
+margin, take turns at that edge for the rest of an episode; a backup that keeps the controls
+until it has taken the system well clear gets it past the obstacle (the arm: docs/worlds.md).
+Either way ``info["executed_action"]`` is what ran and
 ``info["shield"]`` is 1.0 on a step the backup took, so a learner can learn from what was
 executed and reports can count interventions.
 
@@ -26,12 +32,19 @@ def shield_name(config: Any) -> str:
 
 
 class Shield(gym.Wrapper):
-    def __init__(self, env: gym.Env, backup: Decider, threshold: float):
+    def __init__(self, env: gym.Env, backup: Decider, threshold: float,
+                 release: float | None = None):
         super().__init__(env)
         if not math.isfinite(threshold):
             raise ValueError(f"shield threshold must be finite, got {threshold}")
+        release = threshold if release is None else float(release)
+        if not (math.isfinite(release) and release >= threshold):
+            raise ValueError(f"shield release must be finite and at least the threshold "
+                             f"{threshold}, got {release}")
         self.backup = backup
         self.threshold = float(threshold)
+        self.release = release
+        self._engaged = False
         self.interventions = 0
         self.steps = 0
         self._obs: Any = None
@@ -41,10 +54,15 @@ class Shield(gym.Wrapper):
         obs, info = self.env.reset(**kwargs)
         reset_decider(self.backup)
         self._obs, self._margin = obs, float(info.get("margin", math.inf))
+        self._engaged = False
         return obs, info
 
     def step(self, action):
-        take_over = self._margin < self.threshold
+        if self._margin < self.threshold:
+            self._engaged = True
+        elif self._margin >= self.release:
+            self._engaged = False
+        take_over = self._engaged
         executed = self.backup.act(self._obs) if take_over else action
         obs, reward, terminated, truncated, info = self.env.step(executed)
         self.steps += 1

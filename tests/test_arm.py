@@ -12,6 +12,7 @@ from controllers.arm_rule import ArmRuleController
 from envs import make_env, resolve_env_id
 from envs.arm import (
     DISC_SIDE,
+    GAP_CAP,
     JOINT_LIMIT_TOL,
     LINK_RADIUS,
     START_CLEARANCE,
@@ -72,6 +73,8 @@ def test_bad_options_raise_clearly():
         ArmEnv(action_mode="force")
     with pytest.raises(ValueError, match="disc_prob"):
         ArmEnv(disc_prob=1.5)
+    with pytest.raises(ValueError, match="progress must be one of joint, tip, got 'x'"):
+        ArmEnv(progress="x")
 
 
 def test_geometry_ik_and_mass_matrix_match_pybullet():
@@ -111,7 +114,63 @@ def test_observation_names_the_state():
     np.testing.assert_allclose(parts["to_target"], u.target - tip, atol=1e-5)
     np.testing.assert_allclose(parts["disc_centre"], u.disc_centre, atol=1e-6)
     assert parts["disc_radius"][0] == pytest.approx(u.disc_radius) and parts["has_disc"][0] == 1
-    assert obs.shape == (16,) and obs.dtype == np.float32
+    np.testing.assert_allclose(parts["joint_pos"], q / u.upper, atol=1e-5)
+    pts = chain_points(q, u.lengths)
+    for i in range(2):
+        gap = disc_clearance(pts[i:i + 2], u.disc_centre, u.disc_radius, LINK_RADIUS)
+        assert parts["link_gap"][i] == pytest.approx(min(gap, GAP_CAP), abs=1e-5)
+    # The joint angles still to turn lead to a configuration that puts the tip on the target,
+    # the nearer (lever-weighted) of the target's solutions.
+    goal = q + math.pi * parts["to_goal"]
+    np.testing.assert_allclose(chain_points(goal, u.lengths)[-1], u.target, atol=1e-5)
+    lever = np.array([0.9, 0.4])
+    nearest = min(np.linalg.norm((g - q) * lever) for g in u.goal_configs(u.target))
+    assert np.linalg.norm((goal - q) * lever) == pytest.approx(nearest, abs=1e-5)
+    assert obs.shape == (22,) and obs.dtype == np.float32
+    assert env.observation_space.contains(obs)
+
+
+@pytest.mark.parametrize("progress", ["joint", "tip"])
+def test_progress_sums_to_the_documented_total(progress):
+    """Whatever the path, an episode's progress terms sum to 10 d0 (1 - phi_T / phi_0) in joint
+    space, 10 (d0 - d_T) for the tip: dithering cannot inflate them."""
+    env = make_env("arm", action_mode="velocity", progress=progress, disc_prob=1.0)
+    u = env.unwrapped
+    rng = np.random.default_rng(0)
+    for seed in range(3):
+        _, info = env.reset(seed=seed)
+        d0, phi0, total = info["distance"], u._goal_phi, 0.0
+        for _ in range(120):
+            _, _, term, trunc, info = env.step(rng.uniform(-1, 1, 2))
+            total += info["progress"]
+            if term or trunc:
+                break
+        expected = (10 * (d0 - info["distance"]) if progress == "tip"
+                    else 10 * d0 * (1 - u._goal_phi / phi0))
+        assert total == pytest.approx(expected, abs=1e-6)
+
+
+def test_joint_progress_pays_the_long_way_round():
+    """A target across the first joint's limit: turning the long way (the only way) is paid
+    as progress in joint space, where the tip-distance reward pays it negatively at first."""
+    sums = {}
+    for progress in ("joint", "tip"):
+        env = make_env("arm", action_mode="velocity", disc_prob=0.0, progress=progress)
+        u = env.unwrapped
+        env.reset(seed=0)
+        _set_pose(env, [math.radians(150), 0.0])
+        u.target = 0.85 * np.array([math.cos(math.radians(-150)), math.sin(math.radians(-150))])
+        u._tx, u._ty = float(u.target[0]), float(u.target[1])
+        u._goal_list = [g.tolist() for g in u.goal_configs(u.target)]
+        _, info = u._observe()
+        u._phi = u._goal_phi if progress == "joint" else info["distance"]
+        u._progress_scale = 10 * info["distance"] / u._phi if progress == "joint" else 10.0
+        total = 0.0
+        for _ in range(10):  # turn the first joint toward 0, away from the limit
+            _, _, _, _, info = env.step(np.array([-1.0, 0.0]))
+            total += info["progress"]
+        sums[progress] = total
+    assert sums["joint"] > 0.5 and sums["tip"] < -0.5
 
 
 def test_episodes_are_posed_as_documented():
@@ -122,8 +181,11 @@ def test_episodes_are_posed_as_documented():
         obs, info = env.reset(seed=seed)
         assert info["cost"] == 0.0 and info["danger"] == [] and info["margin"] > 0
         assert u.goal_configs(u.target)
+        parts = split_obs(obs, 2)
         if u.disc_centre is None:
-            assert not obs[-4:].any()
+            assert not np.concatenate([parts["disc_centre"], parts["disc_radius"],
+                                       parts["has_disc"]]).any()
+            np.testing.assert_allclose(parts["link_gap"], GAP_CAP, rtol=1e-6)
             continue
         discs += 1
         q = np.arctan2(obs[:2], obs[2:4])
@@ -138,7 +200,7 @@ def test_episodes_are_posed_as_documented():
         side = abs(line[0] * off[1] - line[1] * off[0]) / np.linalg.norm(line)
         assert side <= DISC_SIDE * u.disc_radius + 1e-9
     assert 20 <= discs <= 40  # disc_prob 0.5
-    assert ArmEnv(disc_prob=0.0).reset(seed=1)[0][-1] == 0.0
+    assert split_obs(ArmEnv(disc_prob=0.0).reset(seed=1)[0], 2)["has_disc"][0] == 0.0
 
 
 def _rollout(env, seed, history=0):
@@ -240,3 +302,37 @@ def test_rule_resolves_and_evals_from_the_cli(capsys):
     assert main(["eval", "rule", "arm", "--episodes", "3", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["env"] == "arm" and out["episodes"] == 3 and out["violations"] == 0
+
+
+
+def test_rule_plans_again_when_handed_an_arm_someone_else_moved():
+    """As a shield's backup the rule gets the arm back from a learner mid-episode: it plans
+    from where the arm is (instead of dragging it back to its old reference) and still
+    reaches the target, entering the danger set only when handed the arm inside it."""
+    env = make_env("arm", disc_prob=1.0)
+    ctl = ArmRuleController(env.unwrapped)
+    rng = np.random.default_rng(0)
+    reached, turned_back, steps = 0, 0, []
+    for seed in range(20):
+        obs, info = env.reset(seed=seed)
+        ctl.reset()
+        for _ in range(5):
+            obs, _, _, _, info = env.step(ctl.act(obs))
+        push = rng.uniform(-1, 1, 2)
+        for _ in range(12):  # the learner's turn
+            obs, _, _, _, info = env.step(push)
+        handed_in_danger = info["margin"] <= 0.0
+        first = 0.0
+        for t in range(183):
+            obs, _, term, trunc, info = env.step(ctl.act(obs))
+            assert handed_in_danger or not info["danger"], seed
+            first += info["progress"] if t < 10 else 0.0
+            if term or trunc:
+                break
+        reached += bool(info["reached"])
+        turned_back += first < 0
+        steps.append(t + 1)
+    assert reached >= 19
+    # Tracking the old reference instead turns back in 10 of these 20 episodes and takes 103
+    # steps on average to finish; planning again, 4 and 93.
+    assert turned_back <= 6 and np.mean(steps) < 99

@@ -171,6 +171,20 @@ def test_shield_hands_over_below_the_margin_and_counts():
     assert executed == [1, 1, 0, 1, 0, 1] and env.interventions == 2 == sum(shielded)
 
 
+def test_shield_with_hysteresis_keeps_the_controls_until_the_release_margin():
+    env = Shield(_Corridor(), _GoLeft(), threshold=1.5, release=3.5)
+    env.reset(seed=0)
+    executed = [env.step(1)[4]["executed_action"] for _ in range(7)]
+    # x: 1, 2 (margin 1 < 1.5: engaged) → 1, 0, -1 (margin 4 ≥ 3.5: released) → 0, 1
+    assert executed == [1, 1, 0, 0, 0, 1, 1] and env.interventions == 3
+    env.reset(seed=0)  # a new episode starts with the learner in control
+    assert env.step(1)[4]["shield"] == 0.0
+    with pytest.raises(ValueError, match="release must be finite and at least the threshold"):
+        Shield(_Corridor(), _GoLeft(), threshold=1.5, release=1.0)
+    with pytest.raises(ValueError, match="shield_hysteresis must be >= 0"):
+        SafeguardConfig(shield_hysteresis=-0.1)
+
+
 def test_agents_learn_from_the_executed_action():
     env = gym.make("CartPole-v1")
     for cls in (Safeguard, TRACE):

@@ -31,8 +31,9 @@ The survey's safe on-policy agent, made exact:
   grows the policy cares more about the cost; the division keeps the advantage's scale when
   ``normalize_advantage`` is off (with it on, per-minibatch normalisation makes it moot).
 - **Shield (optional).** ``shield=rule`` (or ``mpc``, or a controller's name) runs the env's
-  backup controller whenever ``info["margin"]`` is below ``shield_margin`` (a Simplex
-  architecture; :mod:`safedrl.shield`); the policy learns from the executed actions and the
+  backup controller from the moment ``info["margin"]`` falls below ``shield_margin`` until
+  it is back at ``shield_margin + shield_hysteresis`` (a Simplex architecture;
+  :mod:`safedrl.shield`); the policy learns from the executed actions and the
   interventions are counted in training and in evaluation.
 
 With several envs each env's lane keeps its own episode's violation indicator (an entry in one
@@ -46,6 +47,7 @@ reward normalisation options included (only the reward is normalised, never the 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -78,7 +80,8 @@ class SafeguardConfig(PPOConfig):
     pid_kd: float = 0.0
     max_multiplier: float = 100.0
     shield: str = "none"  # "none", "rule", "mpc" or a controller name
-    shield_margin: float = 0.2  # the backup acts while info["margin"] is below this
+    shield_margin: float = 0.2  # the backup takes over when info["margin"] falls below this
+    shield_hysteresis: float = 0.0  # ... and hands back once it is this much above it again
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -87,6 +90,9 @@ class SafeguardConfig(PPOConfig):
         check(min(self.pid_kp, self.pid_ki, self.pid_kd) >= 0, "PID gains must be >= 0")
         check(self.max_multiplier >= 0, "max_multiplier must be >= 0")
         check(bool(self.shield.strip()), "shield must be 'none' or a controller name")
+        check(math.isfinite(self.shield_margin), "shield_margin must be finite")
+        check(math.isfinite(self.shield_hysteresis) and self.shield_hysteresis >= 0,
+              f"shield_hysteresis must be >= 0, got {self.shield_hysteresis}")
         # The shield's backup would act in the env's space and the learner in the residual's.
         check(self.shield == "none" or self.residual == "none",
               "residual and shield cannot be combined: choose one")
