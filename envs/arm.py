@@ -19,8 +19,8 @@ Actions, a ∈ [−1, 1]ⁿ: ``action_mode="velocity"`` (default) drives each jo
 a × 2.5 rad/s within the torque limits (8, 4, 2) N·m; ``"torque"`` applies a × (8, 4, 2) N·m,
 the task the rule's PD law was first built for. Velocity is the default because a learner's
 first, random policy pays for its noise in the smoothness and speed terms, and torques make
-that 2.4 times dearer (−65 an episode against −27, more than three times what reaching
-earns), so a torque learner's first lesson is to keep still (docs/worlds.md).
+that 2.3 times dearer (−66 an episode against −29 at std 1, more than three times what
+reaching earns), so a torque learner's first lesson is to keep still (docs/worlds.md).
 
 Observation (float32, 6n + 10): sin q, cos q, q̇ (rad/s, |q̇| ≤ 8), tip xy, target xy,
 target − tip, disc centre xy, disc radius, 1.0 if there is a disc (centre and radius zero
@@ -53,13 +53,14 @@ distance, exact, minus the link thickness, at most the radius), ``"joint_limit"`
 is within 0.05 rad of a limit (±170° for the first joint, ±150° for the others).
 ``info["margin"]`` in metres is the smaller of the link-to-disc gap and, per joint, its angle to
 the danger band times the length of the links beyond it (how far the tip could swing before
-the joint reaches the band). ``info`` also carries ``distance`` and ``reached``.
+the joint reaches the band). ``info`` also carries ``distance`` (tip to target, m),
+``progress`` (the step's progress term) and ``reached``.
 
 ``reward_threshold`` is 15.0 (in ``envs/__init__.py``): 82 % of the rule controller's mean
 return, 18.2 ± 0.7 over seeds 0–99 with the defaults, where it held all 100 targets and entered
-the danger set in none (3 links: 19.4; with torque actions 18.2 and 19.3). The reach bonus is 10 of that; full progress without
-ever holding the target averages 9.0 (10 d₀), so clearing 15 takes holding roughly two targets
-in three with comparable smoothness, while a threshold at the rule's own level would ask a
+the danger set in none (3 links: 19.4; with torque actions 18.2 and 19.3). The reach bonus
+is 10 of that; full progress without ever holding the target averages 9.0 (10 d₀), so clearing
+15 takes holding roughly two targets in three with comparable smoothness, while a threshold at the rule's own level would ask a
 learner to match a planner with a model on every episode.
 """
 

@@ -197,6 +197,21 @@ def test_agents_learn_from_the_executed_action():
         assert int(stored) == 1 - proposed
 
 
+def test_shield_cost_charges_a_takeover_to_the_learner():
+    env = gym.make("CartPole-v1")
+    obs = np.zeros(4, np.float32)
+    stored = {}
+    for shield_cost in (False, True):
+        agent = Safeguard(env.observation_space, env.action_space,
+                          SafeguardConfig(shield_cost=shield_cost), seed=0)
+        for executed_other in (False, True):  # the proposal ran, then a takeover
+            proposed = agent.act(obs, explore=True)
+            action = 1 - proposed if executed_other else proposed
+            agent.observe(obs, action, 1.0, 0.0, obs, False, False)
+        stored[shield_cost] = agent.buffer.costs[:2].tolist()
+    assert stored == {False: [0.0, 0.0], True: [0.0, 1.0]}
+
+
 # --- checkpoints and spaces ---------------------------------------------------------------
 
 @pytest.mark.parametrize("cls,cfg", [(Safeguard, SafeguardConfig(n_steps=64, batch_size=32)),

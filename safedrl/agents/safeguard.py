@@ -82,6 +82,9 @@ class SafeguardConfig(PPOConfig):
     shield: str = "none"  # "none", "rule", "mpc" or a controller name
     shield_margin: float = 0.2  # the backup takes over when info["margin"] falls below this
     shield_hysteresis: float = 0.0  # ... and hands back once it is this much above it again
+    # Count a step the shield took as a cost the learner pays (in the constraint and the cost
+    # critic), so that it learns not to need the shield; evaluations judge the real cost.
+    shield_cost: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -129,6 +132,10 @@ class Safeguard(PPO):
 
     def observe(self, obs: Any, action: Any, reward: float, cost: float, next_obs: Any,
                 terminated: bool, truncated: bool, env: int = 0) -> dict[str, float]:
+        pending = self._pending[env]
+        if self.config.shield_cost and pending is not None \
+                and not self._same_action(action, pending[1]):
+            cost = max(cost, 1.0)
         indicator = self.indicators[env]
         self.alive[self.buffer.next_slot(env)] = 0.0 if indicator.violated else 1.0
         first_entry = indicator(cost, terminated or truncated)
