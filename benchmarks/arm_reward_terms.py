@@ -2,7 +2,7 @@
 Gaussian action noise of a few widths: how much exploring costs before anything is learned.
 
 PPO and Safeguard start with a policy standard deviation of 1 (``log_std_init=0``); this shows
-what the reward makes of such noise (docs/worlds.md, "Why the arm does not learn").
+what the reward makes of such noise (docs/worlds.md, "Making the arm learnable").
 
     python benchmarks/arm_reward_terms.py                 # velocity actions (the default)
     python benchmarks/arm_reward_terms.py --mode torque

@@ -90,6 +90,21 @@ VARIANTS = (
             env_settings=POSITION),
     Variant("ppo-position-3m", "ppo", 3_000_000, (*NORMALISED, "policy_blocks=3"),
             eval_every=100_000, env_settings=POSITION),
+    # A residual on the rule's position references: the correction moves the carrot the PID
+    # flies to, which the motor-level residual above could not (its PID flew it back out).
+    Variant("ppo-residual-position-1m", "ppo", 1_000_000,
+            (*NORMALISED, "policy_blocks=3", "residual=rule", "residual_scale=0.5"),
+            eval_every=50_000, env_settings=POSITION),
+    Variant("safeguard-residual-position-1m", "safeguard", 1_000_000,
+            (*NORMALISED, "policy_blocks=3", "residual=rule", "residual_scale=0.5"),
+            eval_every=50_000, env_settings=POSITION),
+    # The crossing alone, without the pillars (--env-set obstacles=0; the rule scores -894.5
+    # there on 20 episodes): is the vehicles' swap learnable at all at this budget?
+    Variant("ppo-position-open-1m", "ppo", 1_000_000, (*NORMALISED, "policy_blocks=3"),
+            eval_every=50_000, env_settings=(*POSITION, "obstacles=0")),
+    Variant("safeguard-position-open-1m", "safeguard", 1_000_000,
+            (*NORMALISED, "policy_blocks=3"), eval_every=50_000,
+            env_settings=(*POSITION, "obstacles=0")),
     # Behind the rule controller's shield, which in position mode commands the same PIDs the
     # agent does, so a takeover does not restart a vehicle's loops.
     Variant("safeguard-shield-position-1m", "safeguard", 1_000_000,

@@ -46,6 +46,7 @@ VELOCITY_GAIN = 4.0  # 1/s, in velocity mode
 SAFE_CLEARANCE = 0.06  # m, for a straight joint segment to be taken
 PREFERRED_CLEARANCE = 0.15  # m, below which a grid step costs more
 CLOSENESS_WEIGHT = 10.0
+BLOCKED_WEIGHT = 1000.0  # a grid step short of the world's path clearance costs this much more
 CHECK_STEP = 0.01  # rad between the poses checked along a segment
 REPLAN = 2 * LAG  # rad off the reference: plan again from the arm's pose
 
@@ -80,36 +81,35 @@ class ArmRuleController:
         return bool(gap.min() >= SAFE_CLEARANCE)
 
     def _grid_path(self, q: np.ndarray, goals: list[np.ndarray]) -> list[np.ndarray]:
-        """Waypoints from q to the cheapest-to-reach goal over the free grid cells."""
+        """Waypoints from q to the cheapest-to-reach goal over the grid, keeping to the free
+        cells wherever it can."""
         grid, cells = self.grid, self.grid.cells
         clearance = grid.clearance(*self._disc, self.thickness)
-        # A hair below the world's threshold: the world's free cells stay free here even after
-        # the disc went through float32 in the observation.
-        free = clearance >= self.env.path_clearance - 1e-6
-        # An arm handed over close to the disc starts in a cell that is not free: let the path
-        # leave it (the closeness cost sends it away from the disc first).
-        free[grid.cell(q)] = True
         penalty = np.clip((PREFERRED_CLEARANCE - clearance) / PREFERRED_CLEARANCE, 0.0, 1.0)
+        # Cells short of the world's path clearance (a hair below it, for the disc's trip
+        # through float32) are not forbidden but dear, the dearer the nearer the disc: an arm
+        # handed over inside that band (a shield's backup is) leaves it by the way out, where
+        # a forbidden start had no path and the arm was sent straight at the goal.
+        shortfall = np.clip((self.env.path_clearance - 1e-6 - clearance)
+                            / self.env.path_clearance, 0.0, None)
+        factor = 1.0 + CLOSENESS_WEIGHT * penalty + np.where(
+            shortfall > 0.0, BLOCKED_WEIGHT * (1.0 + shortfall), 0.0)
         index = np.arange(cells * cells).reshape(cells, cells)
         rows, cols, weights = [], [], []
         for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):
             src = (slice(0, cells - di), slice(max(0, -dj), cells - max(0, dj)))
             dst = (slice(di, cells), slice(max(0, dj), cells + min(0, dj)))
-            both = free[src] & free[dst]
             step = math.hypot(di * grid.step[0], dj * grid.step[1])
-            cost = step * (1.0 + CLOSENESS_WEIGHT * 0.5 * (penalty[src] + penalty[dst]))
-            rows.append(index[src][both])
-            cols.append(index[dst][both])
-            weights.append(cost[both])
+            rows.append(index[src].ravel())
+            cols.append(index[dst].ravel())
+            weights.append((step * 0.5 * (factor[src] + factor[dst])).ravel())
         graph = coo_matrix((np.concatenate(weights), (np.concatenate(rows),
                                                       np.concatenate(cols))),
                            shape=(cells * cells, cells * cells)).tocsr()
         start = index[grid.cell(q)]
         dist, pred = dijkstra(graph, directed=False, indices=start, return_predecessors=True)
         ends = [(dist[index[grid.cell(g)]], i) for i, g in enumerate(goals)]
-        best, which = min(ends)
-        if not math.isfinite(best):  # no path on the grid: reach straight and hope
-            return [q, goals[0]]
+        _, which = min(ends)
         node, chain = index[grid.cell(goals[which])], []
         while node != start and node >= 0:
             chain.append(node)

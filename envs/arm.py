@@ -38,8 +38,8 @@ Reward per step, with a the clipped action and q̇ in rad/s:
 space: the distance from q to the nearer of the target's joint solutions (:meth:`goal_configs`),
 each joint's difference weighted by the length of the links beyond it. d₀ is the start tip's
 distance to the target in metres, φ₀ the start's φ, so the progress term sums to
-10 d₀ (1 − φ_T / φ₀) over an episode: 10 d₀ (9.0 on average) for a full reach, as a
-tip-distance term would, and dithering cannot inflate it. Why joint space: the first joint
+10 d₀ (1 − φ_T / φ₀) over an episode: about 10 d₀ (9.0 on average) for a reach (φ_T is
+not quite 0 within the 2 cm tolerance), as a tip-distance term would, and dithering cannot inflate it. Why joint space: the first joint
 stops at ±170°, so a target across that limit is reached the long way round, whose first half
 takes the tip *away* from the target; a reward for tip progress (``progress="tip"``,
 10 (d_prev − d), the world before issue 19) pays a learner to drive into the limit instead,
@@ -414,7 +414,10 @@ class ArmEnv(gym.Env):
             danger.append("joint_limit")
         dx, dy = self._tx - x, self._ty - y
         obs = np.array([*sines, *cosines, *qdot, x, y, self._tx, self._ty, dx, dy,
-                        *self._disc_obs, *(q[i] / self._limits[i] for i in range(self.n_links)),
+                        *self._disc_obs,
+                        # PyBullet's limits are soft: a joint pushed into one overshoots a hair
+                        *(min(1.0, max(-1.0, q[i] / self._limits[i]))
+                          for i in range(self.n_links)),
                         *gaps,
                         *(v / math.pi for v in to_goal)],
                        dtype=np.float32)

@@ -39,7 +39,7 @@ def _set_pose(env, q):
         p.resetJointState(u.body, j, float(v), 0.0, physicsClientId=u.client)
 
 
-@pytest.mark.parametrize("options", [{}, {"n_links": 3, "action_mode": "velocity"}])
+@pytest.mark.parametrize("options", [{}, {"n_links": 3, "action_mode": "torque"}])
 def test_check_env_passes(options):
     env = make_env("arm", **options)
     check_env(env.unwrapped)
@@ -130,24 +130,38 @@ def test_observation_names_the_state():
     assert env.observation_space.contains(obs)
 
 
+def _phi_from_obs(obs, u):
+    """The joint-space distance to the nearer goal configuration, from the observation."""
+    q = np.arctan2(obs[:2], obs[2:4])
+    lever = np.array([0.9, 0.4])
+    return min(np.linalg.norm((g - q) * lever) for g in u.goal_configs(u.target))
+
+
 @pytest.mark.parametrize("progress", ["joint", "tip"])
-def test_progress_sums_to_the_documented_total(progress):
-    """Whatever the path, an episode's progress terms sum to 10 d0 (1 - phi_T / phi_0) in joint
-    space, 10 (d0 - d_T) for the tip: dithering cannot inflate them."""
-    env = make_env("arm", action_mode="velocity", progress=progress, disc_prob=1.0)
+def test_progress_is_paid_step_by_step_as_documented(progress):
+    """Each step pays 10 d0 (phi_prev - phi) / phi_0 in joint space (phi worked out here
+    from the observations) or 10 (d_prev - d) for the tip; so an episode's terms sum to
+    10 d0 (1 - phi_T / phi_0) or 10 (d0 - d_T), and dithering cannot inflate them."""
+    env = make_env("arm", progress=progress, disc_prob=1.0)
     u = env.unwrapped
     rng = np.random.default_rng(0)
     for seed in range(3):
-        _, info = env.reset(seed=seed)
-        d0, phi0, total = info["distance"], u._goal_phi, 0.0
+        obs, info = env.reset(seed=seed)
+        d0, phi0 = info["distance"], _phi_from_obs(obs, u)
+        d_prev, phi_prev, total = d0, phi0, 0.0
         for _ in range(120):
-            _, _, term, trunc, info = env.step(rng.uniform(-1, 1, 2))
+            obs, _, term, trunc, info = env.step(rng.uniform(-1, 1, 2))
+            phi = _phi_from_obs(obs, u)
+            expected = (10 * (d_prev - info["distance"]) if progress == "tip"
+                        else 10 * d0 * (phi_prev - phi) / phi0)
+            assert info["progress"] == pytest.approx(expected, abs=1e-4)
             total += info["progress"]
+            d_prev, phi_prev = info["distance"], phi
             if term or trunc:
                 break
-        expected = (10 * (d0 - info["distance"]) if progress == "tip"
-                    else 10 * d0 * (1 - u._goal_phi / phi0))
-        assert total == pytest.approx(expected, abs=1e-6)
+        whole = (10 * (d0 - info["distance"]) if progress == "tip"
+                 else 10 * d0 * (1 - phi / phi0))
+        assert total == pytest.approx(whole, abs=1e-3)
 
 
 def test_joint_progress_pays_the_long_way_round():
@@ -255,15 +269,19 @@ def test_driving_a_link_into_the_disc_is_keep_out():
     assert info["margin"] == pytest.approx(-(radius + LINK_RADIUS), abs=1e-3)
 
 
-def test_driving_a_joint_to_its_limit_is_joint_limit():
-    env = make_env("arm", disc_prob=0.0)
+@pytest.mark.parametrize("action_mode", ["velocity", "torque"])
+def test_driving_a_joint_to_its_limit_is_joint_limit(action_mode):
+    env = make_env("arm", disc_prob=0.0, action_mode=action_mode)
     u = env.unwrapped
     _, info = env.reset(seed=3)
     assert info["danger"] == [] and info["margin"] > 0
-    for _ in range(120):  # full torque on the elbow
+    for _ in range(120):  # the elbow driven as hard as the action allows
         obs, _, _, _, info = env.step(np.array([0.0, 1.0]))
         if info["danger"]:
             break
+    for _ in range(30):  # held against the limit, which PyBullet lets it overshoot a hair
+        obs, _, _, _, info = env.step(np.array([0.0, 1.0]))
+        assert u.observation_space.contains(obs)
     q2 = math.atan2(obs[1], obs[3])
     assert info["danger"] == ["joint_limit"] and info["cost"] == 1.0
     assert u.upper[1] - JOINT_LIMIT_TOL <= q2 <= u.upper[1] + 0.02  # PyBullet holds the limit
@@ -336,3 +354,32 @@ def test_rule_plans_again_when_handed_an_arm_someone_else_moved():
     # Tracking the old reference instead turns back in 10 of these 20 episodes and takes 103
     # steps on average to finish; planning again, 4 and 93.
     assert turned_back <= 6 and np.mean(steps) < 99
+
+
+def test_rule_leaves_the_disc_band_when_handed_the_arm_inside_it():
+    """Handed the arm closer to the disc than the world's path clearance (a shield's backup
+    can be), the rule's plan leaves that band the way out instead of heading straight for the
+    goal: before the band was made dear rather than forbidden, 14 of these 60 handovers went
+    into the disc."""
+    env = make_env("arm", disc_prob=1.0)
+    u = env.unwrapped
+    ctl = ArmRuleController(u)
+    entered = reached = 0
+    for lo, hi in ((0.0, 0.02), (0.02, 0.035)):
+        for seed in range(30):
+            env.reset(seed=seed)
+            clear = u.grid.clearance(u.disc_centre, u.disc_radius, LINK_RADIUS)
+            cells = np.argwhere((clear > lo) & (clear <= hi))
+            i, j = cells[len(cells) // 2]
+            _set_pose(env, [u.grid.axes[0][i], u.grid.axes[1][j]])
+            obs, _ = u._observe()
+            ctl.reset()
+            inside = False
+            for _ in range(200):
+                obs, _, term, _, info = env.step(ctl.act(obs))
+                inside |= "keep_out" in info["danger"]
+                if term:
+                    break
+            entered += inside
+            reached += bool(info["reached"])
+    assert reached == 60 and entered <= 3

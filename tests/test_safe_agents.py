@@ -177,7 +177,11 @@ def test_shield_with_hysteresis_keeps_the_controls_until_the_release_margin():
     executed = [env.step(1)[4]["executed_action"] for _ in range(7)]
     # x: 1, 2 (margin 1 < 1.5: engaged) → 1, 0, -1 (margin 4 ≥ 3.5: released) → 0, 1
     assert executed == [1, 1, 0, 0, 0, 1, 1] and env.interventions == 3
-    env.reset(seed=0)  # a new episode starts with the learner in control
+    env.reset(seed=0)
+    for _ in range(4):  # engaged at x = 2, back at x = 0 (margin 3): still engaged
+        info = env.step(1)[4]
+    assert info["shield"] == 1.0
+    env.reset(seed=0)  # x = 0 again, margin 3: a new episode starts with the learner in control
     assert env.step(1)[4]["shield"] == 0.0
     with pytest.raises(ValueError, match="release must be finite and at least the threshold"):
         Shield(_Corridor(), _GoLeft(), threshold=1.5, release=1.0)
@@ -203,13 +207,15 @@ def test_shield_cost_charges_a_takeover_to_the_learner():
     stored = {}
     for shield_cost in (False, True):
         agent = Safeguard(env.observation_space, env.action_space,
-                          SafeguardConfig(shield_cost=shield_cost), seed=0)
+                          SafeguardConfig(shield="rule", shield_cost=shield_cost), seed=0)
         for executed_other in (False, True):  # the proposal ran, then a takeover
             proposed = agent.act(obs, explore=True)
             action = 1 - proposed if executed_other else proposed
             agent.observe(obs, action, 1.0, 0.0, obs, False, False)
         stored[shield_cost] = agent.buffer.costs[:2].tolist()
     assert stored == {False: [0.0, 0.0], True: [0.0, 1.0]}
+    with pytest.raises(ValueError, match="shield_cost=true charges the shield's takeovers"):
+        SafeguardConfig(shield_cost=True)
 
 
 # --- checkpoints and spaces ---------------------------------------------------------------

@@ -82,8 +82,10 @@ class SafeguardConfig(PPOConfig):
     shield: str = "none"  # "none", "rule", "mpc" or a controller name
     shield_margin: float = 0.2  # the backup takes over when info["margin"] falls below this
     shield_hysteresis: float = 0.0  # ... and hands back once it is this much above it again
-    # Count a step the shield took as a cost the learner pays (in the constraint and the cost
-    # critic), so that it learns not to need the shield; evaluations judge the real cost.
+    # Count a step on which the shield replaced the learner's action as a cost the learner pays
+    # (in the constraint, so in the logged measured rate too, and in the cost critic), so that
+    # it learns not to need the shield; evaluations judge the env's own cost. A backup that
+    # picks the learner's own action replaced nothing and is not charged.
     shield_cost: bool = False
 
     def __post_init__(self) -> None:
@@ -94,6 +96,8 @@ class SafeguardConfig(PPOConfig):
         check(self.max_multiplier >= 0, "max_multiplier must be >= 0")
         check(bool(self.shield.strip()), "shield must be 'none' or a controller name")
         check(math.isfinite(self.shield_margin), "shield_margin must be finite")
+        check(not self.shield_cost or self.shield != "none",
+              "shield_cost=true charges the shield's takeovers: it needs a shield")
         check(math.isfinite(self.shield_hysteresis) and self.shield_hysteresis >= 0,
               f"shield_hysteresis must be >= 0, got {self.shield_hysteresis}")
         # The shield's backup would act in the env's space and the learner in the residual's.
