@@ -15,6 +15,7 @@ both.
 from __future__ import annotations
 
 import csv
+import math
 import warnings
 from collections import defaultdict
 from pathlib import Path
@@ -76,6 +77,25 @@ def _short(value: Any) -> str:
     return fmt_number(value, ".3g", missing="nan") if isinstance(value, float) else str(value)
 
 
+LEGEND_INSIDE = 6  # trials named inside the return panel; more go under the figure
+
+
+def place_trial_legend(fig: Any, ax: Any) -> float:
+    """Name the trials of ``ax`` (the return panel): inside it for a few, under the figure
+    (grown to fit) for more, where a dozen names would cover the curves. Returns the fraction
+    of the figure's height the legend takes at the bottom, for ``tight_layout``'s rect."""
+    handles, labels = ax.get_legend_handles_labels()
+    if len(handles) <= LEGEND_INSIDE:
+        if handles:
+            ax.legend(fontsize=8, loc="best")
+        return 0.0
+    rows = math.ceil(len(handles) / 2)
+    width, height = fig.get_size_inches()
+    fig.set_size_inches(width, height + 0.2 * rows)
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7, frameon=False)
+    return (0.2 * rows + 0.2) / (height + 0.2 * rows)
+
+
 def plot_curves(study: optuna.Study, path: Path, title: str) -> int:
     """Four panels over env steps, one line per finished trial; returns the lines drawn."""
     plt = pyplot()
@@ -123,11 +143,11 @@ def plot_curves(study: optuna.Study, path: Path, title: str) -> int:
         panels["cost"].legend(handles=lines, fontsize=8, loc="best")
     for ax in axes[1]:
         ax.set_xlabel("env steps (mean over a trial's seeds; band: their min to max)")
-    axes[0, 0].legend(fontsize=8, loc="best")
+    below = place_trial_legend(fig, axes[0, 0])
     epsilon = study.user_attrs.get("budget", {}).get("epsilon")
     judged = sorted({judged_label(t.user_attrs, epsilon) for t in complete})
     fig.suptitle(f"{title}\njudged by {' or '.join(judged)}" if judged else title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, below, 1.0, 1.0))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return drawn

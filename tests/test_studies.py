@@ -348,3 +348,19 @@ def test_the_score_curve_draws_each_trial_and_the_rule_controller(tmp_path, monk
     defn = load_study(STUDIES["exploration"])
     name, value = rule_reference(defn, episodes=3)
     assert name == "rule controller" and value > 0
+
+
+@pytest.mark.parametrize("trials,inside", [(3, True), (12, False)])
+def test_a_dozen_trials_are_named_under_the_figure_not_over_the_curves(trials, inside):
+    from safedrl.style import pyplot
+    from studies.figures import place_trial_legend
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(11, 7.5))
+    for i in range(trials):
+        ax.plot([0, 1], [i, i], label=f"#{i}")
+    below = place_trial_legend(fig, ax)
+    assert (ax.get_legend() is not None) == inside and bool(fig.legends) != inside
+    assert (below == 0.0) == inside and 0.0 <= below < 0.3
+    assert fig.get_size_inches()[1] == (7.5 if inside else 7.5 + 0.2 * 6)
+    plt.close(fig)
