@@ -105,6 +105,12 @@ VARIANTS = (
     Variant("safeguard-position-open-1m", "safeguard", 1_000_000,
             (*NORMALISED, "policy_blocks=3"), eval_every=50_000,
             env_settings=(*POSITION, "obstacles=0")),
+    # Two vehicles swapping on an open floor: the smallest crossing there is.
+    Variant("ppo-position-open-pair-1m", "ppo", 1_000_000, (*NORMALISED, "policy_blocks=2"),
+            eval_every=50_000, env_settings=(*POSITION, "obstacles=0", "n_drones=2")),
+    Variant("safeguard-position-open-pair-1m", "safeguard", 1_000_000,
+            (*NORMALISED, "policy_blocks=2"), eval_every=50_000,
+            env_settings=(*POSITION, "obstacles=0", "n_drones=2")),
     # Behind the rule controller's shield, which in position mode commands the same PIDs the
     # agent does, so a takeover does not restart a vehicle's loops.
     Variant("safeguard-shield-position-1m", "safeguard", 1_000_000,
