@@ -60,8 +60,8 @@ the joint reaches the band). ``info`` also carries ``distance`` (tip to target, 
 return, 18.2 ± 0.7 over seeds 0–99 with the defaults, where it held all 100 targets and entered
 the danger set in none (3 links: 19.4; with torque actions 18.2 and 19.3). The reach bonus
 is 10 of that; full progress without ever holding the target averages 9.0 (10 d₀), so clearing
-15 takes holding roughly two targets in three with comparable smoothness, while a threshold at the rule's own level would ask a
-learner to match a planner with a model on every episode.
+15 takes holding roughly two targets in three with comparable smoothness, while a threshold at
+the rule's own level would ask a learner to match a planner with a model on every episode.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ from safedrl.agents import AGENTS
 from safedrl.config import apply_overrides
 from safedrl.deployment import deployed_controllers
 from safedrl.errors import UsageError
-from safedrl.residual import residual_problem
+from safedrl.residual import residual_name, residual_problem
 from safedrl.training import build_config
 
 if TYPE_CHECKING:
@@ -35,7 +35,8 @@ def check_runnable(defn: StudyDef) -> None:
     base = build_config(defn.agent, defn.fixed)
     what = f"{defn.agent} config"
     controllers = set(deployed_controllers(base))
-    configs = [base]  # the ones whose residual is checked against the env's action space
+    # One config per residual the space deploys, to check it against the env's action space.
+    by_residual = {residual_name(base): base}
     works: set[tuple[str, str]] = set()
     failed: list[tuple[dict[str, Any], UsageError]] = []
     for point in _points(defn.space):
@@ -51,12 +52,11 @@ def check_runnable(defn: StudyDef) -> None:
             continue
         works |= {(k, repr(v)) for k, v in point.items()}
         controllers.update(deployed_controllers(config))
-        if getattr(config, "residual", "none") != getattr(base, "residual", "none"):
-            configs.append(config)
+        by_residual.setdefault(residual_name(config), config)
     for point, exc in failed:
         if any((k, repr(v)) not in works for k, v in point.items()) or not point:
             raise _at(defn, point, exc)
-    _check_env(defn, controllers, configs)
+    _check_env(defn, controllers, list(by_residual.values()))
 
 
 def _at(defn: StudyDef, point: dict[str, Any], exc: UsageError) -> UsageError:

@@ -124,8 +124,7 @@ def test_observation_names_the_state():
     goal = q + math.pi * parts["to_goal"]
     np.testing.assert_allclose(chain_points(goal, u.lengths)[-1], u.target, atol=1e-5)
     lever = np.array([0.9, 0.4])
-    nearest = min(np.linalg.norm((g - q) * lever) for g in u.goal_configs(u.target))
-    assert np.linalg.norm((goal - q) * lever) == pytest.approx(nearest, abs=1e-5)
+    assert np.linalg.norm((goal - q) * lever) == pytest.approx(_phi_from_obs(obs, u), abs=1e-5)
     assert obs.shape == (22,) and obs.dtype == np.float32
     assert env.observation_space.contains(obs)
 

@@ -266,6 +266,12 @@ class PPO(Agent):
         return np.array_equal(np.asarray(executed, dtype=np.float32),
                               self._env_action(proposed))
 
+    def proposal_replaced(self, executed: Any, env: int = 0) -> bool:
+        """Whether a shield ran something other than the action env's pending decision
+        proposed (False when nothing is pending)."""
+        pending = self._pending[env]
+        return pending is not None and not self._same_action(executed, pending[1])
+
     def values(self, obs: Any) -> tuple[float, float]:
         """(reward value, cost value) of one observation (as the env gives it)."""
         obs = self.normalizer.observation(obs)
@@ -280,9 +286,9 @@ class PPO(Agent):
         if pending is None:
             raise RuntimeError("observe() without a preceding act(obs, explore=True)"
                                + (f" for env {env}" if len(self._pending) > 1 else ""))
+        shielded = self.proposal_replaced(action, env)
         p_obs, p_action, log_prob, value, cost_value = pending
         self._pending[env] = None
-        shielded = not self._same_action(action, p_action)
         if shielded:
             # A shield replaced the proposal: store what ran, with its probability under the
             # policy that was asked (the behaviour policy of this step).

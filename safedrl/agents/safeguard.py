@@ -136,9 +136,7 @@ class Safeguard(PPO):
 
     def observe(self, obs: Any, action: Any, reward: float, cost: float, next_obs: Any,
                 terminated: bool, truncated: bool, env: int = 0) -> dict[str, float]:
-        pending = self._pending[env]
-        if self.config.shield_cost and pending is not None \
-                and not self._same_action(action, pending[1]):
+        if self.config.shield_cost and self.proposal_replaced(action, env):
             cost = max(cost, 1.0)
         indicator = self.indicators[env]
         self.alive[self.buffer.next_slot(env)] = 0.0 if indicator.violated else 1.0
