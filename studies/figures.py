@@ -1,8 +1,8 @@
 """A study's figures (``safedrl study --report``), redrawn from its own runs: the robotics
 report's curves per swept value (mean evaluation return, evaluation cost, actor and critic loss
 against env steps), the blog's per-episode training score per trial with the world's rule
-controller as a reference line, and Optuna's parameter importances and parallel coordinates
-over the finished trials.
+controller as a reference line, a two-factor grid's certified returns as coloured cells, and
+Optuna's parameter importances and parallel coordinates over the finished trials.
 
 Each trial's curve is the mean over its seeds at each evaluation step, read from the run
 folders the trial recorded (``metrics.csv`` and ``diagnostics.csv``). The title names the
@@ -30,7 +30,7 @@ from safedrl.stats import seed_band
 from safedrl.style import fmt_number, pyplot
 from studies.definition import StudyDef
 from studies.judging import LIMIT_ATTR, is_expected_cost_trial, judged_label
-from studies.objective import report_folder, skipped
+from studies.objective import VERDICT_ATTR, report_folder, skipped
 from studies.presentation import DONE, write_trials_table
 
 # Loss keys the agents log, in the order they are drawn: (actor-side, critic-side).
@@ -153,6 +153,67 @@ def plot_curves(study: optuna.Study, path: Path, title: str) -> int:
     return drawn
 
 
+def plot_grid(study: optuna.Study, path: Path, title: str) -> int:
+    """A two-factor grid (lr × topology, say) as a table of coloured cells: each completed
+    trial's certified return (mean over its seeds; colour), with its violations over all its
+    seeds' certified episodes and its verdict written in. Returns the cells drawn; 0 (nothing
+    written) unless the completed trials sweep exactly two parameters with two values or more.
+    Where the curves draw nine lines over each other, this shows the grid at a glance."""
+    complete = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+                if not skipped(t) and t.user_attrs.get("seed_returns")]
+    swept = sorted({k for t in complete for k in t.params})
+    if len(swept) != 2:
+        return 0
+    rows_key, cols_key = swept
+    rows, cols = (_axis_values(complete, key) for key in swept)
+    if len(rows) < 2 or len(cols) < 2:
+        return 0
+    values = np.full((len(rows), len(cols)), np.nan)
+    notes: dict[tuple[int, int], str] = {}
+    per_seed = study.user_attrs.get("budget", {}).get("certify_episodes")
+    for t in complete:
+        if rows_key not in t.params or cols_key not in t.params:
+            continue
+        i, j = rows.index(_short(t.params[rows_key])), cols.index(_short(t.params[cols_key]))
+        returns = [float(r) for r in t.user_attrs["seed_returns"]]
+        values[i, j] = float(np.mean(returns))
+        violations = t.user_attrs.get("violations", [])
+        n = f"/{int(per_seed) * len(violations)}" if per_seed and violations else ""
+        notes[i, j] = (f"{fmt_number(values[i, j], '.1f')}\n"
+                       f"seeds {', '.join(fmt_number(r, '.0f') for r in returns)}\n"
+                       f"{sum(violations)}{n} violating\n"
+                       f"{str(t.user_attrs.get(VERDICT_ATTR, '?')).capitalize()}")
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(2.6 * len(cols) + 2.0, 1.3 * len(rows) + 1.6))
+    image = ax.imshow(values, cmap="viridis", aspect="auto")
+    fig.colorbar(image, ax=ax, label="certified return (mean over seeds)")
+    finite = values[np.isfinite(values)]
+    middle = float(np.mean([finite.min(), finite.max()])) if finite.size else 0.0
+    for (i, j), text in notes.items():
+        ax.text(j, i, text, ha="center", va="center", fontsize=8,
+                color="black" if values[i, j] > middle else "white")
+    ax.set_xticks(range(len(cols)), cols, fontsize=8)
+    ax.set_yticks(range(len(rows)), rows, fontsize=8)
+    ax.set_xlabel(cols_key)
+    ax.set_ylabel(rows_key)
+    ax.set_title(f"{title}: certified return per grid point")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return len(notes)
+
+
+def _axis_values(trials: list[optuna.trial.FrozenTrial], key: str) -> list[str]:
+    """The values of ``key`` the trials took, as labels: numbers in numeric order, anything
+    else (a topology's list) in the order the trials ran them (a grid's own order)."""
+    labels = list(dict.fromkeys(_short(t.params[key])
+                                for t in sorted(trials, key=lambda t: t.number)
+                                if key in t.params))
+    if all(isinstance(t.params.get(key, 0.0), (int, float)) for t in trials):
+        labels.sort(key=float)
+    return labels
+
+
 def plot_optuna(study: optuna.Study, out: Path) -> list[Path]:
     """Optuna's importance and parallel-coordinate plots, where the trials allow them."""
     plt = pyplot()
@@ -246,6 +307,8 @@ def write_figures(study: optuna.Study, out: Path,
         files.append(out / "curves.png")
     if plot_episode_scores(study, out / "scores.png", study.study_name, reference):
         files.append(out / "scores.png")
+    if plot_grid(study, out / "grid.png", study.study_name):
+        files.append(out / "grid.png")
     return files + plot_optuna(study, out)
 
 

@@ -364,3 +364,41 @@ def test_a_dozen_trials_are_named_under_the_figure_not_over_the_curves(trials, i
     assert (below == 0.0) == inside and 0.0 <= below < 0.3
     assert fig.get_size_inches()[1] == (7.5 if inside else 7.5 + 0.2 * 6)
     plt.close(fig)
+
+
+def test_a_two_factor_grid_is_drawn_as_cells_with_returns_and_violations(tmp_path, monkeypatch):
+    import numpy as np
+    import optuna
+    from matplotlib.figure import Figure
+
+    from studies.figures import plot_grid
+
+    study = optuna.create_study()
+    study.set_user_attr("budget", {"certify_episodes": 100})
+    lrs, nets = (1e-4, 3e-4), ("[256, 128]", "[64, 64]", "[512, 256, 128]")
+    dists = {"lr": optuna.distributions.CategoricalDistribution(lrs),
+             "topology": optuna.distributions.CategoricalDistribution(nets)}
+    for i, lr in enumerate(lrs):
+        for j, net in enumerate(nets[:2] if i else nets):  # one cell left empty
+            study.add_trial(optuna.trial.create_trial(
+                params={"lr": lr, "topology": net}, distributions=dists, value=0.0,
+                user_attrs={"seed_returns": [-10.0 * (i + j), -10.0 * (i + j) - 2.0],
+                            "violations": [i, j], "verdict": "safe" if i + j == 0 else "unsafe"}))
+    saved = []
+    monkeypatch.setattr(Figure, "savefig", lambda fig, *a, **k: saved.append(fig))
+    assert plot_grid(study, tmp_path / "grid.png", "t") == 5
+    ax = saved[0].axes[0]
+    image = ax.get_images()[0].get_array()
+    assert image.shape == (2, 3)
+    cells = np.ma.filled(np.ma.asarray(image, dtype=float), np.nan)
+    assert cells[0, 0] == -1.0 and cells[1, 1] == -21.0 and np.isnan(cells[1, 2])
+    texts = [t.get_text() for t in ax.texts]
+    assert "-1.0\nseeds -0, -2\n0/200 violating\nSafe" in texts
+    assert any(t.startswith("-21.0") and "2/200 violating\nUnsafe" in t for t in texts)
+    assert [t.get_text() for t in ax.get_yticklabels()] == ["0.0001", "0.0003"]
+    # One swept parameter is not a grid: nothing is drawn.
+    single = optuna.create_study()
+    single.add_trial(optuna.trial.create_trial(params={"lr": 1e-4}, value=0.0,
+                                               distributions={"lr": dists["lr"]},
+                                               user_attrs={"seed_returns": [1.0]}))
+    assert plot_grid(single, tmp_path / "g.png", "t") == 0
