@@ -192,6 +192,8 @@ def plot_grid(study: optuna.Study, path: Path, title: str) -> int:
     for (i, j), text in notes.items():
         ax.text(j, i, text, ha="center", va="center", fontsize=8,
                 color="black" if values[i, j] > middle else "white")
+    for i, j in zip(*np.nonzero(np.isnan(values)), strict=True):  # a point still to run
+        ax.text(j, i, "not finished", ha="center", va="center", fontsize=8, color="grey")
     ax.set_xticks(range(len(cols)), cols, fontsize=8)
     ax.set_yticks(range(len(rows)), rows, fontsize=8)
     ax.set_xlabel(cols_key)
@@ -209,7 +211,8 @@ def _axis_values(trials: list[optuna.trial.FrozenTrial], key: str) -> list[str]:
     labels = list(dict.fromkeys(_short(t.params[key])
                                 for t in sorted(trials, key=lambda t: t.number)
                                 if key in t.params))
-    if all(isinstance(t.params.get(key, 0.0), (int, float)) for t in trials):
+    values = [t.params[key] for t in trials if key in t.params]
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
         labels.sort(key=float)
     return labels
 

@@ -25,6 +25,7 @@ from studies.storage import (
     DEFAULT_HEARTBEAT_S,
     DEFAULT_STORAGE,
     artifact_dir,
+    local_file,
     open_storage,
     study_lock,
 )
@@ -38,7 +39,8 @@ from studies.workers import (
     work,
 )
 
-__all__ = ["StudyOutcome", "default_parallelism", "prepare_study", "run_study", "study_outcome",
+__all__ = ["StudyOutcome", "default_parallelism", "load_stored_study", "prepare_study",
+           "run_study", "study_outcome",
            "usable_cores"]
 
 
@@ -55,15 +57,20 @@ def default_parallelism(defn: StudyDef) -> tuple[int, int]:
 
 def prepare_study(name: str, overrides: dict[str, Any] | None = None,
                   storage: str | None = None, heartbeat_s: float = DEFAULT_HEARTBEAT_S,
-                  workers: int = 1) -> tuple[StudyDef, str]:
+                  workers: int = 1, existing: bool = False) -> tuple[StudyDef, str]:
     """Every check before anything runs: ``name`` (a registered study or a TOML file), the
     workers, the study with its ``overrides`` (the env included: :func:`load_study`), then the
-    storage, opened (and made) so that an unreachable one fails now. Returns the definition and
-    the storage URL (``storage``, else :data:`DEFAULT_STORAGE`) for :func:`run_study`."""
+    storage, opened (and made, unless ``existing``: a SQLite or journal file must then be
+    there) so that an unreachable one fails now. Returns the definition and the storage URL
+    (``storage``, else :data:`DEFAULT_STORAGE`) for :func:`run_study`."""
     path = find_study(name)
     check_workers(workers)
     defn = load_study(path, overrides)
     url = storage or DEFAULT_STORAGE
+    file = local_file(url)
+    if existing and file is not None and not file.is_file():
+        raise UsageError(f"no study storage at {str(file)!r}: run the study first (the same "
+                         "command without --no-run), or give its --storage")
     open_storage(url, heartbeat_s)
     return defn, url
 
@@ -104,6 +111,22 @@ def run_study(defn: StudyDef, storage: str = DEFAULT_STORAGE,
         run_workers(defn, storage, runs_root, heartbeat_s, workers, seed_workers, progress,
                     eval_processes)
     write_study_note(study, defn)
+    return study
+
+
+def load_stored_study(defn: StudyDef, storage: str = DEFAULT_STORAGE) -> optuna.Study:
+    """The study as ``storage`` holds it, running and queueing nothing (``study --no-run``: the
+    table and report of a study another process or an earlier session is running); a
+    UsageError when the storage has no such study or holds it with other settings."""
+    quiet_optuna()
+    name = study_name(defn)
+    try:
+        study = optuna.load_study(study_name=name, storage=open_storage(storage))
+    except KeyError:
+        raise UsageError(f"storage {storage!r} holds no study {name!r}: run it first (the "
+                         "same command without --no-run)") from None
+    if "budget" in study.user_attrs:  # (one that never ran has none, and nothing is written)
+        _check_budget(study, defn, name)
     return study
 
 

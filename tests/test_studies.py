@@ -165,6 +165,40 @@ def test_cli_study_errors_are_one_line(capsys, in_tmp):
     assert not (in_tmp / "runs").exists()
 
 
+def test_no_run_shows_what_the_storage_holds_and_runs_nothing(capsys, in_tmp):
+    tiny = _write(in_tmp, TINY)
+    for argv, message in [
+        (["study", str(tiny), "--storage", "sqlite:///missing.db", "--no-run"],
+         "no study storage at 'missing.db': run the study first"),
+        (["study", str(tiny), "--no-run", "--confirm", "1"], "--no-run runs nothing"),
+    ]:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not (in_tmp / "missing.db").exists()  # looking made nothing
+    optuna.create_study(study_name="other", storage="sqlite:///empty.db")
+    assert main(["study", str(tiny), "--storage", "sqlite:///empty.db", "--no-run"]) == 2
+    assert "holds no study 'tiny:ppo:cartpole': run it first" in capsys.readouterr().err
+    study = run_study(load_study(tiny), "sqlite:///s.db", progress=False)
+    import sqlite3
+
+    with sqlite3.connect(in_tmp / "s.db") as db:  # as a worker killed mid-trial leaves it
+        db.execute("UPDATE trials SET state = 'FAIL' WHERE number = 0")
+    before = len(study.get_trials())
+    capsys.readouterr()
+    assert main(["study", str(tiny), "--storage", "sqlite:///s.db", "--no-run",
+                 "--report", "rep"]) == 0
+    out, err = capsys.readouterr()
+    assert "(as stored)" in out and "1 trial(s) not finished (0 marked running)" in err
+    assert (in_tmp / "rep" / "trials.md").is_file()
+    after = optuna.load_study(study_name=study.study_name, storage="sqlite:///s.db")
+    assert len(after.get_trials()) == before  # nothing queued, nothing run
+    # A different budget is another study's setting: refused, as a resume would be.
+    assert main(["study", str(tiny), "--storage", "sqlite:///s.db", "--no-run",
+                 "--steps", "512"]) == 2
+    assert "was run with other settings" in capsys.readouterr().err
+
+
 def test_shipped_studies_are_valid():
     assert "tau-sweep" in STUDIES
     for path in STUDIES.values():
@@ -378,11 +412,11 @@ def test_a_two_factor_grid_is_drawn_as_cells_with_returns_and_violations(tmp_pat
     lrs, nets = (1e-4, 3e-4), ("[256, 128]", "[64, 64]", "[512, 256, 128]")
     dists = {"lr": optuna.distributions.CategoricalDistribution(lrs),
              "topology": optuna.distributions.CategoricalDistribution(nets)}
-    for i, lr in enumerate(lrs):
+    for i, lr in reversed(list(enumerate(lrs))):  # the larger rate first: sorted on the axis
         for j, net in enumerate(nets[:2] if i else nets):  # one cell left empty
             study.add_trial(optuna.trial.create_trial(
                 params={"lr": lr, "topology": net}, distributions=dists, value=0.0,
-                user_attrs={"seed_returns": [-10.0 * (i + j), -10.0 * (i + j) - 2.0],
+                user_attrs={"seed_returns": [-10.0 * (i + j) - 1.0, -10.0 * (i + j) - 3.0],
                             "violations": [i, j], "verdict": "safe" if i + j == 0 else "unsafe"}))
     saved = []
     monkeypatch.setattr(Figure, "savefig", lambda fig, *a, **k: saved.append(fig))
@@ -391,10 +425,11 @@ def test_a_two_factor_grid_is_drawn_as_cells_with_returns_and_violations(tmp_pat
     image = ax.get_images()[0].get_array()
     assert image.shape == (2, 3)
     cells = np.ma.filled(np.ma.asarray(image, dtype=float), np.nan)
-    assert cells[0, 0] == -1.0 and cells[1, 1] == -21.0 and np.isnan(cells[1, 2])
+    assert cells[0, 0] == -2.0 and cells[1, 1] == -22.0 and np.isnan(cells[1, 2])
     texts = [t.get_text() for t in ax.texts]
-    assert "-1.0\nseeds -0, -2\n0/200 violating\nSafe" in texts
-    assert any(t.startswith("-21.0") and "2/200 violating\nUnsafe" in t for t in texts)
+    assert "-2.0\nseeds -1, -3\n0/200 violating\nSafe" in texts
+    assert any(t.startswith("-22.0") and "2/200 violating\nUnsafe" in t for t in texts)
+    assert texts.count("not finished") == 1
     assert [t.get_text() for t in ax.get_yticklabels()] == ["0.0001", "0.0003"]
     # One swept parameter is not a grid: nothing is drawn.
     single = optuna.create_study()

@@ -48,6 +48,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="then retrain the best K safe trials on fresh seeds (never used by the "
                    "search), certify them on fresh episodes and show tuned against confirmed "
                    "return and bound (stored in the study: the same command again resumes)")
+    s.add_argument("--no-run", action="store_true",
+                   help="run and queue nothing: show the trials table (and --report) of what "
+                   "the storage holds, e.g. of a study another process or an earlier session "
+                   "is running")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_study)
 
@@ -76,6 +80,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     from studies.presentation import best_safe_line, start_line, trials_table
     from studies.runner import (
         default_parallelism,
+        load_stored_study,
         prepare_study,
         run_study,
         study_outcome,
@@ -84,19 +89,24 @@ def cmd_study(args: argparse.Namespace) -> int:
 
     if args.confirm is not None and args.confirm < 1:
         raise UsageError(f"--confirm must be a number of trials >= 1, got {args.confirm}")
+    if args.no_run and args.confirm:
+        raise UsageError("--no-run runs nothing, and --confirm retrains: give one of them")
     defn, url = prepare_study(args.name, {"agent": args.agent, "env": args.env,
                                           "steps": args.steps, "seeds": args.seeds,
                                           "envs": args.envs, "device": args.device,
                                           "trials": args.trials,
                                           "prune_unsafe": args.prune_unsafe or None},
                               args.storage, args.heartbeat,
-                              1 if args.workers is None else args.workers)
+                              1 if args.workers is None else args.workers,
+                              existing=args.no_run)
     # --workers W: W trials at once, their seeds one after another; by default the cores are
     # spent first on a trial's seeds (studies.runner.default_parallelism).
     workers, seed_workers = ((args.workers, 1) if args.workers is not None
                              else default_parallelism(defn))
-    print(start_line(defn, url, workers, seed_workers), file=sys.stderr)
     start = time.perf_counter()
+    if args.no_run:
+        return _show_stored(load_stored_study(defn, url), defn, args)
+    print(start_line(defn, url, workers, seed_workers), file=sys.stderr)
     study = run_study(defn, url, runs_root=args.runs, progress=not args.quiet,
                       workers=workers, heartbeat_s=args.heartbeat, seed_workers=seed_workers)
     confirmed = {}
@@ -124,6 +134,29 @@ def cmd_study(args: argparse.Namespace) -> int:
     if outcome.message:
         print(f"safedrl: {outcome.message}", file=sys.stderr)
     return outcome.status
+
+
+def _show_stored(study, defn, args: argparse.Namespace) -> int:
+    """``--no-run``: the table, best line and report of what the storage holds."""
+    from safedrl.style import terminal
+    from studies.confirmation import stored_confirmations
+    from studies.definition import study_name
+    from studies.presentation import best_safe_line, trials_table
+    from studies.workers import still_running, unfinished
+
+    confirmed = {n: c.record() for n, c in stored_confirmations(study, defn).items()}
+    terminal().print(trials_table(study, f"{study_name(defn)} (as stored)", confirmed))
+    print(best_safe_line(study, defn))
+    left, running = unfinished(study, defn), still_running(study)
+    if left:
+        print(f"{left} trial(s) not finished ({running} marked running); the same command "
+              "without --no-run runs them", file=sys.stderr)
+    if args.report is not None:
+        from studies.figures import write_report
+
+        files = write_report(study, defn, args.runs, args.report)
+        print("report: " + ", ".join(str(f) for f in files))
+    return 0
 
 
 def cmd_dashboard(args: argparse.Namespace) -> int:
