@@ -30,8 +30,10 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -39,8 +41,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from resumable_runs import finished, train_resumably  # noqa: E402
+from resumable_runs import TERMINAL, finished, run_child, status, train_resumably  # noqa: E402
 from run_claims import DEFAULT_HEARTBEAT_S, heartbeat, try_claim  # noqa: E402
+
+from safedrl.json_io import write_json  # noqa: E402
 
 RESULTS = Path("benchmarks/results/survey")
 SEEDS = (0, 1, 2)
@@ -146,67 +150,108 @@ def run_dir(root: Path, job: Job) -> Path:
 
 
 def done(root: Path, job: Job) -> bool:
+    """Nothing is left to do: certified, or (a run) diverged, which is a result that Table 1
+    counts and nothing can certify."""
     folder = run_dir(root, job)
     if job.plan is None:
         return (folder / "compare.json").is_file()
-    return finished(folder) and (folder / "certify.json").is_file()
+    state = status(folder)
+    return state == "diverged" or (state == "finished" and (folder / "certify.json").is_file())
 
 
 def _env_args(settings: tuple[str, ...]) -> list[str]:
     return [arg for value in settings for arg in ("--env-set", value)]
 
 
+STOP = threading.Event()  # set on SIGTERM or Ctrl-C: every job's child is asked to stop
+
+
+class _Either:
+    """Set when either event is (``wait`` as threading.Event's, polled): the campaign stopping,
+    or this job's claim lost to another process."""
+
+    def __init__(self, *events: threading.Event):
+        self.events = events
+
+    def wait(self, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while True:
+            if any(e.is_set() for e in self.events):
+                return True
+            if time.monotonic() >= end:
+                return False
+            time.sleep(min(0.1, timeout))
+
+
 def _compare(env: str, deciders: list[str], settings: tuple[str, ...], out: Path,
-             episodes: int, log: Path) -> int:
+             episodes: int, log: Path, stop: _Either) -> int:
     """``safedrl compare`` of ``deciders`` on the campaign's seeded episodes into ``out``."""
     if out.exists():
         shutil.rmtree(out)  # a certification cut short: do it again
     cmd = [sys.executable, "-m", "safedrl.cli", "compare", env, "--deciders", ",".join(deciders),
            "--episodes", str(episodes), "--seed", "0", "--out", str(out), "--quiet",
            *_env_args(settings)]
-    with open(log, "a") as f:
-        return subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT)
+    return run_child(cmd, log, stop)
 
 
-def run_job(root: Path, job: Job, episodes: int) -> str:
-    """Do what is left of ``job``; a line saying what happened."""
+def run_job(root: Path, job: Job, episodes: int, stop: _Either) -> tuple[str, bool]:
+    """Do what is left of ``job``: (a line saying what happened, whether it is done)."""
     folder = run_dir(root, job)
     folder.parent.mkdir(parents=True, exist_ok=True)
     log = folder.parent / f"{folder.name}.log"
     start = time.perf_counter()
+    minutes = lambda: f"{(time.perf_counter() - start) / 60:.1f} min"  # noqa: E731
     if job.plan is None:
         code = _compare(job.world.certify_env, list(job.controllers), job.env_settings, folder,
-                        episodes, log)
-        return f"{job.name}: certified, exit {code}, {(time.perf_counter() - start) / 60:.1f} min"
+                        episodes, log, stop)
+        if code != 0 or not done(root, job):
+            return f"{job.name}: certification failed (exit {code}; {log})", False
+        return f"{job.name}: certified, {minutes()}", True
     plan = job.plan
-    if not finished(folder):
+    if status(folder) not in TERMINAL:
         args = [plan.agent, job.world.train_env, "--steps", str(plan.steps), "--seed",
                 str(job.seed), "--envs", str(plan.envs), "--quiet", *_env_args(job.env_settings)]
         for value in plan.settings:
             args += ["--set", value]
-        code, _ = train_resumably(folder, args, log)
+        code, _ = train_resumably(folder, args, log, stop)
+        if status(folder) == "diverged":
+            return f"{job.name}: diverged (counted in Table 1, not certified), {minutes()}", True
         if code != 0 or not finished(folder):
-            return f"{job.name}: training stopped (exit {code}); the same command goes on"
+            return (f"{job.name}: training stopped (exit {code}; {log}); the same command "
+                    "goes on"), False
     out = folder / "certification"
     code = _compare(job.world.certify_env, [f"{plan.agent}:{folder / 'checkpoint.pt'}"],
-                    job.env_settings, out, episodes, log)
-    if code != 0:
-        return f"{job.name}: certification failed (exit {code}; {log})"
-    (row,) = json.loads((out / "compare.json").read_text())
-    (folder / "certify.json").write_text(json.dumps(row, indent=2))
-    return f"{job.name}: trained and certified, {(time.perf_counter() - start) / 60:.1f} min"
+                    job.env_settings, out, episodes, log, stop)
+    rows = json.loads((out / "compare.json").read_text()) if code == 0 else []
+    if len(rows) != 1:
+        return f"{job.name}: certification failed (exit {code}; {log})", False
+    write_json(folder / "certify.json", rows[0])
+    return f"{job.name}: trained and certified, {minutes()}", True
 
 
-def claim_and_run(root: Path, job: Job, episodes: int, heartbeat_s: float) -> str:
+def claim_and_run(root: Path, job: Job, episodes: int, heartbeat_s: float) -> tuple[str, bool]:
+    """(a line, False when this process failed the job); a job held elsewhere is not ours."""
+    try:
+        return _claim_and_run(root, job, episodes, heartbeat_s)
+    except Exception as exc:  # one job's failure (a file system error …) must not end the rest
+        return f"{job.name}: failed: {type(exc).__name__}: {exc}", False
+
+
+def _claim_and_run(root: Path, job: Job, episodes: int, heartbeat_s: float) -> tuple[str, bool]:
+    if STOP.is_set():
+        return f"{job.name}: not started (stopping)", True
     if done(root, job):
-        return f"{job.name}: kept"
+        return f"{job.name}: kept", True
     claim = root / "claims" / f"{job.name}.claim"
     if not try_claim(claim, heartbeat_s):
-        return f"{job.name}: another process holds it"
-    with heartbeat(claim, heartbeat_s):
+        return f"{job.name}: another process holds it", True
+    with heartbeat(claim, heartbeat_s) as held:
         if done(root, job):  # finished by another process between our two looks
-            return f"{job.name}: kept"
-        return run_job(root, job, episodes)
+            return f"{job.name}: kept", True
+        line, ok = run_job(root, job, episodes, _Either(STOP, held.lost))
+        if held.lost.is_set():
+            return f"{job.name}: another process took it over; stopped here", True
+        return line, ok
 
 
 def prune_checkpoints(root: Path, jobs: list[Job]) -> int:
@@ -234,10 +279,16 @@ def report(root: Path, out: Path, jobs: list[Job]) -> int:
     return subprocess.call(cmd)
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plan", choices=sorted(PLANS), default="survey")
-    parser.add_argument("--stage", choices=("run", "report", "all"), default="all")
+    parser.add_argument("--stage", choices=("run", "report", "all"), default="all",
+                        help="run the jobs, write the report (over everything under --root, "
+                        "whatever --only says), or both")
     parser.add_argument("--only", help="comma-separated worlds or jobs (see --list)")
     parser.add_argument("--jobs", type=int, default=1, help="jobs at once in this process")
     parser.add_argument("--episodes", type=int, default=EPISODES)
@@ -252,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.jobs < 1 or args.episodes < 1 or args.heartbeat <= 0:
         parser.error("--jobs and --episodes must be at least 1 and --heartbeat positive")
+    if "," in str(args.root.resolve()):
+        parser.error("--root must not contain a comma (checkpoints are named in --deciders)")
     jobs = jobs_of(PLANS[args.plan])
     if args.only:
         wanted = {w.strip() for w in args.only.split(",") if w.strip()}
@@ -264,11 +317,27 @@ def main(argv: list[str] | None = None) -> int:
         for job in jobs:
             print(f"{'done' if done(args.root, job) else 'todo'}  {job.name}")
         return 0
+    failed = 0
     if args.stage in ("run", "all"):
-        with ThreadPoolExecutor(args.jobs) as pool:
-            for line in pool.map(lambda j: claim_and_run(args.root, j, args.episodes,
-                                                         args.heartbeat), jobs):
+        # SIGTERM (a scheduler's stop) as Ctrl-C: the children are asked to stop, keep their
+        # resume points, and the claims are released, so the same command goes on at once.
+        signal.signal(signal.SIGTERM, _interrupt)
+        pool = ThreadPoolExecutor(args.jobs)
+        try:
+            for line, ok in pool.map(lambda j: claim_and_run(args.root, j, args.episodes,
+                                                             args.heartbeat), jobs):
                 print(line, flush=True)
+                failed += not ok
+        except KeyboardInterrupt:
+            STOP.set()
+            for signum in (signal.SIGINT, signal.SIGTERM):  # a second one: still stopping
+                signal.signal(signum, signal.SIG_IGN)
+            print("stopping: the running jobs keep what they have; the same command goes on",
+                  file=sys.stderr, flush=True)
+            pool.shutdown(wait=True, cancel_futures=True)
+            return 130
+        pool.shutdown()
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
         if args.prune_checkpoints:
             print(f"deleted {prune_checkpoints(args.root, jobs)} checkpoint files", flush=True)
     if args.stage in ("report", "all"):
@@ -276,8 +345,9 @@ def main(argv: list[str] | None = None) -> int:
         if left:
             print(f"{left} of {len(jobs)} jobs are not done: the report covers the rest",
                   flush=True)
-        return report(args.root, args.out, jobs)
-    return 0
+        code = report(args.root, args.out, jobs)
+        return code or int(failed > 0)
+    return int(failed > 0)
 
 
 if __name__ == "__main__":

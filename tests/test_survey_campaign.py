@@ -1,8 +1,9 @@
 """The survey campaign (benchmarks/survey_campaign.py): claims that let several processes split
-its jobs, and two processes running the smoke plan's CartPole world together, each job done
-once, then a resume that keeps everything."""
+its jobs, a stop that keeps what is done, two processes running the smoke plan's CartPole world
+together (each job done once), and a resume that keeps everything."""
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -11,50 +12,115 @@ from pathlib import Path
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCHMARKS))
 
-from run_claims import heartbeat, holder_name, try_claim  # noqa: E402
+import run_claims  # noqa: E402
+from run_claims import TOKEN, heartbeat, owns, try_claim  # noqa: E402
+
+JOBS = ["cartpole-controllers-rule", "cartpole-ppo-seed0", "cartpole-ppo-seed1",
+        "cartpole-safeguard-seed0", "cartpole-safeguard-seed1"]
 
 
-def test_a_claim_is_held_until_released_and_a_dead_holders_claim_is_taken_over(tmp_path):
+def _age(path: Path, seconds: float) -> None:
+    old = time.time() - seconds
+    os.utime(path, (old, old))
+
+
+def test_a_live_claim_is_respected_and_a_dead_holders_is_taken_over(tmp_path):
     claim = tmp_path / "claims" / "job.claim"
-    assert try_claim(claim, heartbeat_s=60)
-    assert claim.read_text() == holder_name()
+    assert try_claim(claim, heartbeat_s=60) and owns(claim)
+    assert claim.read_text() == f"{TOKEN} 60"
     assert not try_claim(claim, heartbeat_s=60)  # held (by us, but a claim is a claim)
-    claim.write_text("elsewhere:1")
-    old = time.time() - 181  # three heartbeats of 60 s and a second: its holder is dead
-    os.utime(claim, (old, old))
-    assert try_claim(claim, heartbeat_s=60, settle_s=0.0)
-    assert claim.read_text() == holder_name()
-    with heartbeat(claim, every_s=0.05):
-        os.utime(claim, (old, old))
-        time.sleep(0.3)
-        assert time.time() - claim.stat().st_mtime < 1.0  # touched while held
+    claim.write_text("elsewhere:1:x 60")
+    _age(claim, 170)  # under three of its holder's beats: alive
+    assert not try_claim(claim, heartbeat_s=1)  # our own shorter beat does not matter
+    _age(claim, 181)
+    assert try_claim(claim, heartbeat_s=60) and owns(claim)
+    assert sorted(p.name for p in claim.parent.iterdir()) == ["job.claim"]
+    claim.write_text("")  # a holder that died while writing its claim
+    assert not try_claim(claim, heartbeat_s=60)  # judged by our interval: still young
+    _age(claim, 181)
+    assert try_claim(claim, heartbeat_s=60) and owns(claim)
+
+
+def test_a_takeover_that_finds_a_fresh_claim_gives_it_back(tmp_path, monkeypatch):
+    # Another process took the stale claim over between our look and our rename: what we moved
+    # is its fresh claim, which goes back, and the job is not ours.
+    claim = tmp_path / "job.claim"
+    claim.write_text("other:2:y 60")
+    _age(claim, 600)
+    real = run_claims._read
+    looks = iter([("dead:1:z", 60.0)])
+    monkeypatch.setattr(run_claims, "_read", lambda path: next(looks, None) or real(path))
+    assert not try_claim(claim, heartbeat_s=60)
+    assert claim.read_text() == "other:2:y 60"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["job.claim"]
+    # The same, but a third process claimed the empty path before we could give it back: its
+    # claim stands (the one we moved learns on its next beat that it lost the job).
+    real_rename = os.rename
+
+    def rename_then_third_claims(src, dst):
+        real_rename(src, dst)
+        if Path(dst) != claim:
+            claim.write_text("third:3:w 60")
+
+    looks = iter([("dead:1:z", 60.0)])
+    monkeypatch.setattr(run_claims.os, "rename", rename_then_third_claims)
+    assert not try_claim(claim, heartbeat_s=60)
+    assert claim.read_text() == "third:3:w 60"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["job.claim"]
+
+
+def test_the_heartbeat_touches_its_claim_notices_a_takeover_and_releases_only_its_own(tmp_path):
+    claim = tmp_path / "job.claim"
+    assert try_claim(claim, heartbeat_s=60)
+    with heartbeat(claim, every_s=0.05) as held:
+        _age(claim, 600)
+        time.sleep(0.5)
+        assert time.time() - claim.stat().st_mtime < 5.0 and not held.lost.is_set()
     assert not claim.exists()  # released after the block
-    claim.write_text("elsewhere:1")
-    with heartbeat(claim, every_s=60):
-        pass
-    assert claim.exists()  # only its holder releases a claim
+    assert try_claim(claim, heartbeat_s=60)
+    with heartbeat(claim, every_s=0.05) as held:
+        claim.write_text("other:2:y 60")  # taken over while we worked
+        deadline = time.time() + 10
+        while not held.lost.is_set() and time.time() < deadline:
+            time.sleep(0.05)
+        assert held.lost.is_set()
+    assert claim.read_text() == "other:2:y 60"  # only its holder releases a claim
 
 
-def test_two_processes_split_the_campaign_and_a_resume_keeps_it(tmp_path):
-    cmd = [sys.executable, str(BENCHMARKS / "survey_campaign.py"), "--plan", "smoke",
-           "--only", "cartpole", "--stage", "run", "--root", str(tmp_path / "c"),
-           "--episodes", "3"]
+def _campaign(root: Path) -> list[str]:
+    return [sys.executable, str(BENCHMARKS / "survey_campaign.py"), "--plan", "smoke",
+            "--only", "cartpole", "--stage", "run", "--root", str(root), "--episodes", "3"]
+
+
+def test_a_stopped_campaign_goes_on_split_over_two_processes_each_job_once(tmp_path):
+    root = tmp_path / "c"
+    cmd = _campaign(root)
+    # SIGTERM (a scheduler's stop) while the first job runs: exit 130, claims released.
+    first = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             cwd=tmp_path)
+    deadline = time.time() + 120
+    while not list((root / "claims").glob("*.claim")) and time.time() < deadline:
+        time.sleep(0.2)
+    first.send_signal(signal.SIGTERM)
+    out = first.communicate(timeout=120)[0]
+    assert first.returncode == 130, out
+    assert "stopping" in out and not list((root / "claims").iterdir())
     procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               cwd=tmp_path) for _ in range(2)]
     outputs = [p.communicate(timeout=540)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outputs
-    jobs = ["cartpole-controllers-rule", "cartpole-ppo-seed0", "cartpole-ppo-seed1",
-            "cartpole-safeguard-seed0", "cartpole-safeguard-seed1"]
     lines = [line for out in outputs for line in out.splitlines()]
-    did = [line.split(":")[0] for line in lines if "certified" in line]
-    assert sorted(did) == jobs, lines  # every job done once, by one of the two
-    assert all(len(out.strip().splitlines()) == len(jobs) for out in outputs)
-    runs = tmp_path / "c" / "cartpole" / "runs"
+    did = sorted(line.split(":")[0] for line in lines
+                 if ": trained and certified," in line or ": certified," in line)
+    kept_before = [line.split(":")[0] for line in outputs[0].splitlines()
+                   if line.endswith(": kept")]
+    assert len(did) == len(set(did)) and set(did) | set(kept_before) == set(JOBS), lines
+    assert all(len(o.strip().splitlines()) == len(JOBS) for o in outputs)
+    runs = root / "cartpole" / "runs"
     for agent in ("ppo", "safeguard"):
         for seed in (0, 1):
-            certify = (runs / agent / f"seed{seed}" / "certify.json").read_text()
-            assert '"episodes": 3' in certify
-    assert not list((tmp_path / "c" / "claims").iterdir())  # every claim released
+            assert '"episodes": 3' in (runs / agent / f"seed{seed}" / "certify.json").read_text()
+    assert not list((root / "claims").iterdir())  # every claim released, no strays
     again = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert again.returncode == 0
-    assert again.stdout.splitlines() == [f"{job}: kept" for job in jobs]
+    assert again.stdout.splitlines() == [f"{job}: kept" for job in JOBS]
