@@ -65,7 +65,10 @@ def test_it_plans_for_one_to_eight_vehicles(n):
 
 
 def test_a_vehicle_whose_solve_fails_plays_its_plan_then_the_rule(swarm, monkeypatch):
-    mpc = make_controller("mpc", ENV_ID, swarm)
+    # A solve later than its share of the decision period is a fallback too: on a loaded
+    # machine a real solve ran past the default 11 ms and made one more (16 against 14). The
+    # counts below are about failed solves only, so no wall-clock limit may interfere.
+    mpc = make_controller("mpc", ENV_ID, swarm, {"time_limit": 60.0})
     obs, _ = swarm.reset(seed=0)
     mpc.reset()
     for _ in range(5):
