@@ -20,8 +20,8 @@ class StopSignal(Protocol):
     def wait(self, timeout: float) -> bool: ...
 
 
-TERMINAL = ("finished", "diverged")
-STOPPED = -15  # run_child's code for a child never started because the stop was set  # a result: a diverged run is counted, never trained again
+TERMINAL = ("finished", "diverged")  # a result: a diverged run is counted, never trained again
+STOPPED = -15  # run_child's code for a child never started because the stop was set
 
 
 def status(folder: Path) -> str | None:

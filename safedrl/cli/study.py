@@ -111,14 +111,14 @@ def cmd_study(args: argparse.Namespace) -> int:
                       workers=workers, heartbeat_s=args.heartbeat, seed_workers=seed_workers)
     confirmed = {}
     if args.confirm:
-        from studies.confirmation import confirm_best, confirmation_markdown, stored_confirmations
+        from studies.confirmation import confirm_best, confirmation_markdown
         from studies.presentation import write_study_note
 
         confirmations = confirm_best(study, defn, args.confirm, args.runs,
                                      workers=args.workers or usable_cores(),
                                      progress=not args.quiet)
         write_study_note(study, defn)
-        confirmed = {n: c.record() for n, c in stored_confirmations(study, defn).items()}
+        confirmed = _confirmed(study, defn)
     wall = time.perf_counter() - start
     terminal().print(trials_table(study, f"{study_name(defn)} ({wall:.0f} s this run)",
                                   confirmed))
@@ -126,36 +126,43 @@ def cmd_study(args: argparse.Namespace) -> int:
     if args.confirm:
         print(confirmation_markdown(confirmations, defn))
     if args.report is not None:
-        from studies.figures import write_report
-
-        files = write_report(study, defn, args.runs, args.report)
-        print("report: " + ", ".join(str(f) for f in files))
+        _write_report(study, defn, args)
     outcome = study_outcome(study, defn)
     if outcome.message:
         print(f"safedrl: {outcome.message}", file=sys.stderr)
     return outcome.status
 
 
+def _confirmed(study, defn) -> dict:
+    """The stored confirmations' records, by trial number, for the trials table."""
+    from studies.confirmation import stored_confirmations
+
+    return {n: c.record() for n, c in stored_confirmations(study, defn).items()}
+
+
+def _write_report(study, defn, args: argparse.Namespace) -> None:
+    from studies.figures import write_report
+
+    files = write_report(study, defn, args.runs, args.report)
+    print("report: " + ", ".join(str(f) for f in files))
+
+
 def _show_stored(study, defn, args: argparse.Namespace) -> int:
     """``--no-run``: the table, best line and report of what the storage holds."""
     from safedrl.style import terminal
-    from studies.confirmation import stored_confirmations
     from studies.definition import study_name
     from studies.presentation import best_safe_line, trials_table
     from studies.workers import still_running, unfinished
 
-    confirmed = {n: c.record() for n, c in stored_confirmations(study, defn).items()}
-    terminal().print(trials_table(study, f"{study_name(defn)} (as stored)", confirmed))
+    terminal().print(trials_table(study, f"{study_name(defn)} (as stored)",
+                                  _confirmed(study, defn)))
     print(best_safe_line(study, defn))
     left, running = unfinished(study, defn), still_running(study)
     if left:
         print(f"{left} trial(s) not finished ({running} marked running); the same command "
               "without --no-run runs them", file=sys.stderr)
     if args.report is not None:
-        from studies.figures import write_report
-
-        files = write_report(study, defn, args.runs, args.report)
-        print("report: " + ", ".join(str(f) for f in files))
+        _write_report(study, defn, args)
     return 0
 
 
