@@ -43,6 +43,7 @@ RESULTS = Path("benchmarks/results/swarm")
 ENVS = 8
 NORMALISED = ("normalize_obs=true", "normalize_reward=true")
 POSITION = ("action_mode=position",)
+SHAPED = ("progress_weight=30", "fence_ends=true")
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,9 @@ class Variant:
     seeds: tuple[int, ...] = (0,)
     env_settings: tuple[str, ...] = ()  # --env-set of the run and of its certification
     eval_every: int | None = None  # None: safedrl train's default (a twentieth of the budget)
+    # --env-set of the run only, such as a shaping term: certification leaves them out, so
+    # every decider is measured on the world's own reward.
+    train_env_settings: tuple[str, ...] = ()
 
 
 VARIANTS = (
@@ -116,6 +120,22 @@ VARIANTS = (
     Variant("safeguard-shield-position-1m", "safeguard", 1_000_000,
             (*NORMALISED, "policy_blocks=3", "shield=rule"), seeds=(0, 1, 2), eval_every=50_000,
             env_settings=POSITION),
+    # Trained with a progress term (the step's fall in each vehicle's distance to its goal,
+    # times 30) and the geofence ending the episode as a contact does, certified on the
+    # world's own reward. One vehicle on the open floor, 300k steps of PPO: -750.6 without the
+    # progress term (hovering: -720), -396.9 with it (flying the goal error straight: -245).
+    # Without fence_ends the three vehicles climbed to 4-6 m, over the pillars (docs/swarm.md).
+    Variant("ppo-position-shaped-1m", "ppo", 1_000_000, (*NORMALISED, "policy_blocks=3"),
+            eval_every=50_000, env_settings=POSITION, train_env_settings=SHAPED),
+    Variant("safeguard-position-shaped-1m", "safeguard", 1_000_000,
+            (*NORMALISED, "policy_blocks=3"), eval_every=50_000, env_settings=POSITION,
+            train_env_settings=SHAPED),
+    Variant("ppo-position-open-pair-shaped-1m", "ppo", 1_000_000,
+            (*NORMALISED, "policy_blocks=2"), eval_every=50_000,
+            env_settings=(*POSITION, "obstacles=0", "n_drones=2"), train_env_settings=SHAPED),
+    Variant("ppo-position-open-shaped-1m", "ppo", 1_000_000, (*NORMALISED, "policy_blocks=3"),
+            eval_every=50_000, env_settings=(*POSITION, "obstacles=0"),
+            train_env_settings=SHAPED),
 )
 
 
@@ -131,7 +151,7 @@ def train_one(variant: Variant, seed: int) -> str:
             "--seed", str(seed)]
     for value in variant.settings:
         args += ["--set", value]
-    for value in variant.env_settings:
+    for value in (*variant.env_settings, *variant.train_env_settings):
         args += ["--env-set", value]
     if variant.eval_every is not None:
         args += ["--eval-every", str(variant.eval_every)]

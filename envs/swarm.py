@@ -34,7 +34,17 @@ physics steps, thrust and drag torque applied as one body-frame wrench per physi
   hovering there for 10 s (−2,160), and an agent would learn to crash.
   ``info["vehicle_rewards"]`` splits the step's reward by vehicle (they sum to it): each
   vehicle's own hover terms (times the steps left, on a crash), the −1000 shared by the
-  vehicles in contact. Agents with ``vehicle_rewards=true`` learn from it (docs/swarm.md).
+  vehicles in contact (or out of the fence, with ``fence_ends``). Agents with
+  ``vehicle_rewards=true`` learn from it (docs/swarm.md).
+  ``progress_weight`` (default 0: off) adds, for training, a progress term per vehicle: the
+  step's fall in its distance to its goal times the weight. A difference of potentials (Ng et
+  al. 1999, undiscounted), it sums over an episode to the weight times each vehicle's net
+  approach d₀ − d_T, whatever the path; but an action's effect on it shows at once, where the
+  distance term's is spread over the return. Certify without it, on the world's own reward.
+  ``fence_ends=true`` (default false) ends the episode when a vehicle leaves the geofence, as a
+  contact does (−1000 and the rest of the episode), for training: agents that do not know the
+  fence climb over the 2 m ceiling, out of reach of the pillars and of an exploring neighbour,
+  where the reward charges them only their distance (docs/swarm.md).
 - **Danger set** (``info["danger"]``, each reason naming its vehicles): ``contact(i)`` (vehicle
   i touches anything: the ground, an obstacle, another vehicle), ``separation(i,j)`` (closer
   than ``separation``, centre to centre), ``clearance(i)`` (nearer than ``clearance`` to an
@@ -85,7 +95,8 @@ class SwarmEnv(gym.Env):
                  tilt_limit: float = 0.5, rpm_range: float = 0.05, position_weight: float = 1.0,
                  neighbours: int = 2, nearest_obstacles: int = 2, physics_hz: int = 240,
                  control_hz: int = 30, action_mode: str = "motors",
-                 reference_range: float = 0.7, render_mode: str | None = None):
+                 reference_range: float = 0.7, progress_weight: float = 0.0,
+                 fence_ends: bool = False, render_mode: str | None = None):
         if not 1 <= n_drones <= MAX_VEHICLES:
             raise ValueError(f"n_drones must lie in [1, {MAX_VEHICLES}], got {n_drones}")
         if not 0 <= obstacles <= MAX_OBSTACLES:
@@ -99,8 +110,9 @@ class SwarmEnv(gym.Env):
             raise ValueError(f"floor {floor} < {START_HEIGHT} < ceiling {ceiling} must hold")
         if arena <= start_radius:
             raise ValueError(f"arena ({arena}) must exceed start_radius ({start_radius})")
-        if neighbours < 0 or nearest_obstacles < 0 or position_weight < 0:
-            raise ValueError("neighbours, nearest_obstacles and position_weight must be >= 0")
+        if min(neighbours, nearest_obstacles, position_weight, progress_weight) < 0:
+            raise ValueError("neighbours, nearest_obstacles, position_weight and "
+                             "progress_weight must be >= 0")
         if physics_hz % control_hz:
             raise ValueError(f"physics_hz ({physics_hz}) must be a multiple of control_hz "
                              f"({control_hz})")
@@ -122,6 +134,8 @@ class SwarmEnv(gym.Env):
         self.separation, self.clearance = float(separation), float(clearance)
         self.tilt_limit, self.rpm_range = float(tilt_limit), float(rpm_range)
         self.position_weight = float(position_weight)
+        self.progress_weight = float(progress_weight)
+        self.fence_ends = bool(fence_ends)
         # An obstacle's axis from every start, goal and other axis: so that no vehicle starts
         # or ends within the clearance of an obstacle.
         self.obstacle_gap = max(OBSTACLE_GAP, self.obstacle_radius + self.clearance + 0.1)
@@ -308,7 +322,16 @@ class SwarmEnv(gym.Env):
         spec = getattr(self, "spec", None)  # TimeLimit's limit, which --env-set may change
         self._episode_steps = int(getattr(spec, "max_episode_steps", None) or EPISODE_STEPS)
         self._steps = 0
+        self._distances = self._goal_distances()
         return self._observation(), self._safety([])
+
+    def _outside_fence(self) -> set[int]:
+        pos = self._positions()
+        return {i for i, (x, y, z) in enumerate(pos)
+                if max(abs(x), abs(y)) > self.arena or z > self.ceiling}
+
+    def _goal_distances(self) -> np.ndarray:
+        return np.linalg.norm(self.goals - self._positions(), axis=1)
 
     def _motor_commands(self, action) -> np.ndarray:
         """The (N, 4) motor commands of an action in this env's ``action_mode``."""
@@ -344,10 +367,15 @@ class SwarmEnv(gym.Env):
         shares = np.array([-(hover_terms(s) + self.position_weight
                              * float(np.linalg.norm(self.goals[i] - s["pos"])))
                            for i, s in enumerate(self._states)])
-        crashed = bool(touching)
+        ended = sorted(touching | (self._outside_fence() if self.fence_ends else set()))
+        crashed = bool(ended)
         if crashed:  # see the module's docstring: a crash never pays
             shares *= max(self._episode_steps - self._steps, 0)
-            shares[sorted(touching)] += COLLISION_REWARD / len(touching)
+            shares[ended] += COLLISION_REWARD / len(ended)
+        if self.progress_weight:
+            distances = self._goal_distances()
+            shares += self.progress_weight * (self._distances - distances)
+            self._distances = distances
         info["vehicle_rewards"] = shares
         return self._observation(), float(shares.sum()), crashed, False, info
 

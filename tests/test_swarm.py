@@ -123,6 +123,55 @@ def test_the_reward_is_split_by_vehicle_at_every_step():
         env.close()
 
 
+def test_the_progress_term_pays_each_vehicles_approach_and_nothing_else():
+    # The same seeded flight with and without the term: the rewards differ by the weight
+    # times each vehicle's fall in distance to its goal, step by step.
+    plain, shaped = (make_env("swarm", options={"action_mode": "position",
+                                                "progress_weight": w}) for w in ("0", "30"))
+    try:
+        plain.reset(seed=4)
+        shaped.reset(seed=4)
+        goals = shaped.unwrapped.goals
+        rng = np.random.default_rng(1)
+        before = np.linalg.norm(goals - shaped.unwrapped._positions(), axis=1)
+        for _ in range(15):
+            action = rng.uniform(-1, 1, 9)
+            _, r0, t0, _, info0 = plain.step(action)
+            _, r1, t1, _, info1 = shaped.step(action)
+            after = np.linalg.norm(goals - shaped.unwrapped._positions(), axis=1)
+            expected = 30.0 * (before - after)
+            np.testing.assert_allclose(info1["vehicle_rewards"] - info0["vehicle_rewards"],
+                                       expected, atol=1e-9)
+            assert r1 - r0 == pytest.approx(float(expected.sum()), abs=1e-9)
+            assert t0 == t1
+            before = after
+            if t0:
+                break
+    finally:
+        plain.close()
+        shaped.close()
+
+
+def test_fence_ends_makes_leaving_the_geofence_a_crash():
+    # Every vehicle climbs at full command: over the 2 m ceiling, the plain world goes on
+    # (geofence is a danger reason only); with fence_ends the episode ends at -1000 and more.
+    for fence_ends, must_end in (("false", False), ("true", True)):
+        env = make_env("swarm", options={"action_mode": "position", "fence_ends": fence_ends})
+        try:
+            env.reset(seed=5)
+            up = np.tile([0.0, 0.0, 1.0], 3)
+            for _ in range(200):
+                _, reward, terminated, _, info = env.step(up)
+                outside = any(d.startswith("geofence") for d in info["danger"])
+                if outside or terminated:
+                    break
+            assert outside and terminated is must_end, fence_ends
+            if must_end:
+                assert reward < -1000.0
+        finally:
+            env.close()
+
+
 @pytest.mark.parametrize("n", [1, 8])
 def test_one_to_eight_vehicles(n):
     env = make_env("swarm", options={"n_drones": str(n), "obstacles": "8"})
@@ -142,6 +191,7 @@ def test_one_to_eight_vehicles(n):
     ({"n_drones": "8", "separation": "1.0"}, "closer than the separation"),
     ({"action_mode": "rpm"}, "action_mode must be one of 'motors', 'position'"),
     ({"reference_range": "0"}, "reference_range must be > 0"),
+    ({"progress_weight": "-1"}, "progress_weight must be >= 0"),
 ])
 def test_bad_options_are_one_line(options, message):
     from safedrl.errors import UsageError
