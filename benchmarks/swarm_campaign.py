@@ -136,6 +136,10 @@ VARIANTS = (
     Variant("ppo-position-open-shaped-1m", "ppo", 1_000_000, (*NORMALISED, "policy_blocks=3"),
             eval_every=50_000, env_settings=(*POSITION, "obstacles=0"),
             train_env_settings=SHAPED),
+    # Between the open floor (learned with the aids) and the four pillars (not learned): two.
+    Variant("ppo-position-two-pillars-shaped-1m", "ppo", 1_000_000,
+            (*NORMALISED, "policy_blocks=3"), eval_every=50_000,
+            env_settings=(*POSITION, "obstacles=2"), train_env_settings=SHAPED),
 )
 
 
