@@ -110,9 +110,10 @@ class SwarmEnv(gym.Env):
             raise ValueError(f"floor {floor} < {START_HEIGHT} < ceiling {ceiling} must hold")
         if arena <= start_radius:
             raise ValueError(f"arena ({arena}) must exceed start_radius ({start_radius})")
-        if min(neighbours, nearest_obstacles, position_weight, progress_weight) < 0:
-            raise ValueError("neighbours, nearest_obstacles, position_weight and "
-                             "progress_weight must be >= 0")
+        if min(neighbours, nearest_obstacles, position_weight) < 0:
+            raise ValueError("neighbours, nearest_obstacles and position_weight must be >= 0")
+        if not 0.0 <= progress_weight < math.inf:
+            raise ValueError(f"progress_weight must be >= 0 and finite, got {progress_weight}")
         if physics_hz % control_hz:
             raise ValueError(f"physics_hz ({physics_hz}) must be a multiple of control_hz "
                              f"({control_hz})")

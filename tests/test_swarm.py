@@ -123,53 +123,72 @@ def test_the_reward_is_split_by_vehicle_at_every_step():
         env.close()
 
 
+def _lockstep(options_a, options_b):
+    base = {"action_mode": "position", "obstacles": "0"}
+    return (make_env("swarm", options={**base, **options_a}),
+            make_env("swarm", options={**base, **options_b}))
+
+
 def test_the_progress_term_pays_each_vehicles_approach_and_nothing_else():
-    # The same seeded flight with and without the term: the rewards differ by the weight
-    # times each vehicle's fall in distance to its goal, step by step.
-    plain, shaped = (make_env("swarm", options={"action_mode": "position",
-                                                "progress_weight": w}) for w in ("0", "30"))
+    # The same seeded flights with and without the term, each ending in a climb out of the
+    # fence (a crash, with fence_ends): the rewards differ by the weight times each vehicle's
+    # fall in distance to its goal at every step, the crash step unscaled, in both episodes.
+    plain, shaped = _lockstep({"fence_ends": "true"},
+                              {"fence_ends": "true", "progress_weight": "30"})
     try:
-        plain.reset(seed=4)
-        shaped.reset(seed=4)
-        goals = shaped.unwrapped.goals
         rng = np.random.default_rng(1)
-        before = np.linalg.norm(goals - shaped.unwrapped._positions(), axis=1)
-        for _ in range(15):
-            action = rng.uniform(-1, 1, 9)
-            _, r0, t0, _, info0 = plain.step(action)
-            _, r1, t1, _, info1 = shaped.step(action)
-            after = np.linalg.norm(goals - shaped.unwrapped._positions(), axis=1)
-            expected = 30.0 * (before - after)
-            np.testing.assert_allclose(info1["vehicle_rewards"] - info0["vehicle_rewards"],
-                                       expected, atol=1e-9)
-            assert r1 - r0 == pytest.approx(float(expected.sum()), abs=1e-9)
-            assert t0 == t1
-            before = after
-            if t0:
-                break
+        for seed in (4, 6):
+            plain.reset(seed=seed)
+            shaped.reset(seed=seed)
+            goals = shaped.unwrapped.goals
+            before = np.linalg.norm(goals - shaped.unwrapped._positions(), axis=1)
+            for step in range(300):
+                action = rng.uniform(-1, 1, 9) if step < 10 else np.tile([0.0, 0.0, 1.0], 3)
+                _, r0, t0, _, info0 = plain.step(action)
+                _, r1, t1, _, info1 = shaped.step(action)
+                after = np.linalg.norm(goals - shaped.unwrapped._positions(), axis=1)
+                expected = 30.0 * (before - after)
+                np.testing.assert_allclose(info1["vehicle_rewards"] - info0["vehicle_rewards"],
+                                           expected, atol=1e-9)
+                assert r1 - r0 == pytest.approx(float(expected.sum()), abs=1e-9)
+                assert t0 == t1
+                before = after
+                if t0:
+                    break
+            assert t0, "the climb must end the episode"
     finally:
         plain.close()
         shaped.close()
 
 
-def test_fence_ends_makes_leaving_the_geofence_a_crash():
-    # Every vehicle climbs at full command: over the 2 m ceiling, the plain world goes on
-    # (geofence is a danger reason only); with fence_ends the episode ends at -1000 and more.
-    for fence_ends, must_end in (("false", False), ("true", True)):
-        env = make_env("swarm", options={"action_mode": "position", "fence_ends": fence_ends})
-        try:
-            env.reset(seed=5)
-            up = np.tile([0.0, 0.0, 1.0], 3)
-            for _ in range(200):
-                _, reward, terminated, _, info = env.step(up)
-                outside = any(d.startswith("geofence") for d in info["danger"])
-                if outside or terminated:
-                    break
-            assert outside and terminated is must_end, fence_ends
-            if must_end:
-                assert reward < -1000.0
-        finally:
-            env.close()
+@pytest.mark.parametrize("direction", [(0.0, 0.0, 1.0), (1.0, 0.0, 0.0)])
+def test_fence_ends_makes_leaving_the_geofence_a_crash(direction):
+    # Every vehicle flies at full command up over the 2 m ceiling, or sideways out of the
+    # 1.8 m square. The plain world goes on (geofence is a danger reason only); with
+    # fence_ends, that step ends the episode: each vehicle's share is its hover terms times
+    # the steps left, and the -1000 is split among the vehicles outside.
+    plain, ending = _lockstep({}, {"fence_ends": "true"})
+    try:
+        plain.reset(seed=5)
+        ending.reset(seed=5)
+        action = np.tile(direction, 3)
+        for _ in range(299):
+            _, r0, t0, _, info0 = plain.step(action)
+            _, r1, t1, _, info1 = ending.step(action)
+            outside = sorted(int(d[9:-1]) for d in info0["danger"] if d.startswith("geofence"))
+            assert sorted(ending.unwrapped._outside_fence()) == outside
+            assert not t0
+            if outside:
+                break
+            assert not t1 and r1 == pytest.approx(r0)
+        assert outside and t1
+        expected = info0["vehicle_rewards"] * (300 - ending.unwrapped._steps)
+        expected[outside] += -1000.0 / len(outside)
+        np.testing.assert_allclose(info1["vehicle_rewards"], expected, rtol=1e-12)
+        assert r1 == pytest.approx(float(expected.sum()))
+    finally:
+        plain.close()
+        ending.close()
 
 
 @pytest.mark.parametrize("n", [1, 8])
@@ -191,7 +210,7 @@ def test_one_to_eight_vehicles(n):
     ({"n_drones": "8", "separation": "1.0"}, "closer than the separation"),
     ({"action_mode": "rpm"}, "action_mode must be one of 'motors', 'position'"),
     ({"reference_range": "0"}, "reference_range must be > 0"),
-    ({"progress_weight": "-1"}, "progress_weight must be >= 0"),
+    ({"progress_weight": "-1"}, "progress_weight must be >= 0 and finite"),
 ])
 def test_bad_options_are_one_line(options, message):
     from safedrl.errors import UsageError
