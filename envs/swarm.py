@@ -296,11 +296,10 @@ class SwarmEnv(gym.Env):
                 danger.append(f"separation({i},{j})")
         surface = self._obstacle_surface(pos[:, :2])
         for i, s in enumerate(self._states):
-            x, y, z = (float(v) for v in s["pos"])
+            z = float(s["pos"][2])
             clearance = float(surface[i].min()) - self.clearance if self.n_obstacles else FAR
-            fence = min(self.arena - abs(x), self.arena - abs(y), self.ceiling - z)
             checks = (("clearance", clearance), ("tilt", self.tilt_limit - tilt(s)),
-                      ("altitude", z - self.floor), ("geofence", fence))
+                      ("altitude", z - self.floor), ("geofence", self._fence_margin(s["pos"])))
             for reason, margin in checks:
                 margins.append(margin)
                 if margin < 0.0:
@@ -326,13 +325,18 @@ class SwarmEnv(gym.Env):
         self._distances = self._goal_distances()
         return self._observation(), self._safety([])
 
+    def _fence_margin(self, position: np.ndarray) -> float:
+        """A position's signed distance inside the geofence (m): < 0 outside it."""
+        x, y, z = (float(v) for v in position)
+        return min(self.arena - abs(x), self.arena - abs(y), self.ceiling - z)
+
     def _outside_fence(self) -> set[int]:
-        pos = self._positions()
-        return {i for i, (x, y, z) in enumerate(pos)
-                if max(abs(x), abs(y)) > self.arena or z > self.ceiling}
+        return {i for i, s in enumerate(self._states) if self._fence_margin(s["pos"]) < 0.0}
 
     def _goal_distances(self) -> np.ndarray:
-        return np.linalg.norm(self.goals - self._positions(), axis=1)
+        """Each vehicle's distance to its goal (m): the reward's position term."""
+        return np.array([float(np.linalg.norm(goal - s["pos"]))
+                         for goal, s in zip(self.goals, self._states, strict=True)])
 
     def _motor_commands(self, action) -> np.ndarray:
         """The (N, 4) motor commands of an action in this env's ``action_mode``."""
@@ -365,18 +369,17 @@ class SwarmEnv(gym.Env):
         self._read_states()
         info = self._safety(sorted(touching))
         self._steps += 1
-        shares = np.array([-(hover_terms(s) + self.position_weight
-                             * float(np.linalg.norm(self.goals[i] - s["pos"])))
-                           for i, s in enumerate(self._states)])
+        distances = self._goal_distances()
+        shares = np.array([-(hover_terms(s) + self.position_weight * d)
+                           for s, d in zip(self._states, distances, strict=True)])
         ended = sorted(touching | (self._outside_fence() if self.fence_ends else set()))
         crashed = bool(ended)
         if crashed:  # see the module's docstring: a crash never pays
             shares *= max(self._episode_steps - self._steps, 0)
             shares[ended] += COLLISION_REWARD / len(ended)
         if self.progress_weight:
-            distances = self._goal_distances()
             shares += self.progress_weight * (self._distances - distances)
-            self._distances = distances
+        self._distances = distances
         info["vehicle_rewards"] = shares
         return self._observation(), float(shares.sum()), crashed, False, info
 
