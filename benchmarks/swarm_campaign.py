@@ -58,6 +58,9 @@ class Variant:
     # --env-set of the run only, such as a shaping term: certification leaves them out, so
     # every decider is measured on the world's own reward.
     train_env_settings: tuple[str, ...] = ()
+    # The label of a variant whose run of the same seed this one starts from (train --init):
+    # a curriculum, from an easier setting of the world to a harder one.
+    init_from: str | None = None
 
 
 VARIANTS = (
@@ -140,7 +143,19 @@ VARIANTS = (
     Variant("ppo-position-two-pillars-shaped-1m", "ppo", 1_000_000,
             (*NORMALISED, "policy_blocks=3"), eval_every=50_000,
             env_settings=(*POSITION, "obstacles=2"), train_env_settings=SHAPED),
+    # The from-scratch run with both aids was still improving at 1M (1-3 of 10 evaluation
+    # episodes in danger from 600k on): the same for three times the budget.
+    Variant("ppo-position-shaped-3m", "ppo", 3_000_000, (*NORMALISED, "policy_blocks=3"),
+            eval_every=100_000, env_settings=POSITION, train_env_settings=SHAPED),
+    # A curriculum: the four pillars, starting from the open-floor policy of the same seed
+    # (train --init), which flies the crossing but not around pillars (-2,762 on them as it is).
+    Variant("ppo-position-shaped-from-open-1m", "ppo", 1_000_000,
+            (*NORMALISED, "policy_blocks=3"), eval_every=50_000, env_settings=POSITION,
+            train_env_settings=SHAPED, init_from="ppo-position-open-shaped-1m"),
 )
+
+
+BY_LABEL = {variant.label: variant for variant in VARIANTS}
 
 
 def run_dir(variant: Variant, seed: int) -> Path:
@@ -159,6 +174,12 @@ def train_one(variant: Variant, seed: int) -> str:
         args += ["--env-set", value]
     if variant.eval_every is not None:
         args += ["--eval-every", str(variant.eval_every)]
+    if variant.init_from is not None:
+        source = run_dir(BY_LABEL[variant.init_from], seed)
+        if not finished(source):
+            return (f"{variant.label} seed {seed}: waits for {variant.init_from} seed {seed} "
+                    "(it starts from that run's checkpoint): train it first")
+        args += ["--init", str(source / "checkpoint.pt")]
     code, wall = train_resumably(folder, args, folder.parent / f"seed{seed}.log")
     return f"{variant.label} seed {seed}: exit {code}, {wall / 60:.1f} min"
 

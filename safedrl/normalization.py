@@ -157,3 +157,17 @@ class Normalizer:
                 raise ValueError(f"normalisation statistics of shape {mean.shape} do not fit "
                                  f"observations of shape {stats.mean.shape}")
             stats.mean, stats.var, stats.count = mean, var, float(state[keys[2]])
+
+    def start_from(self, state: Mapping[str, torch.Tensor], weight: float) -> None:
+        """Begin a new run from another run's statistics (``train --init``): they are loaded,
+        then counted as at most ``weight`` observations, so that the new run's own
+        observations outweigh them within a few rollouts (its world may differ: that is why
+        it is a new run). A feature that never varied in the old run (variance at the floor:
+        a slot that always read "nothing there") has no scale to keep and starts at unit
+        variance, as a fresh normaliser's does; otherwise its first values in the new world
+        would all be clipped to ±``clip_obs``."""
+        self.load_state_tensors(state)
+        for stats in (self.obs_stats, self.return_stats):
+            stats.count = min(stats.count, float(weight))
+        constant = self.obs_stats.var <= VARIANCE_FLOOR
+        self.obs_stats.var = np.where(constant, 1.0, self.obs_stats.var)

@@ -41,7 +41,7 @@ import numpy as np
 
 from safedrl.agents import AGENTS, Agent
 from safedrl.agents.base import blocks_problem, device_problem, size_problem
-from safedrl.checkpoint import save_atomically, save_checkpoint
+from safedrl.checkpoint import load_checkpoint, save_atomically, save_checkpoint
 from safedrl.config import apply_overrides, config_to_dict
 from safedrl.deployment import ControllerMaker, deploy, deployed_controllers, deployment_label
 from safedrl.errors import DiskFull, UsageError, is_disk_full
@@ -112,6 +112,10 @@ class RunSpec:
     env_imports: tuple[str, ...] = ()
     vector_kwargs: dict[str, Any] = field(default_factory=dict)
     resume: bool = False  # continue the run in run_dir from its resume.pt (safedrl.resume)
+    # A checkpoint whose networks the run starts from (``train --init``), and what config.json
+    # records of it: where it was, its agent, its steps and how its env was made.
+    init: Path | None = None
+    init_record: dict[str, Any] | None = None
 
     def make_recorded_env(self) -> gym.Env:
         """One of the run's training envs: :meth:`make_env`, keeping what a resume replays."""
@@ -256,8 +260,13 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                 device: str = "cpu", vector: str = "auto",
                 *, env_maker: EnvMaker, controller_maker: ControllerMaker | None = None,
                 env_options: dict[str, Any] | None = None, env_imports: tuple[str, ...] = (),
-                vector_kwargs: dict[str, Any] | None = None, resume: bool = False) -> RunSpec:
-    """Check every input of a run and choose its folder; raises UsageError on bad input."""
+                vector_kwargs: dict[str, Any] | None = None, resume: bool = False,
+                init: str | Path | None = None) -> RunSpec:
+    """Check every input of a run and choose its folder; raises UsageError on bad input.
+
+    ``init`` names a checkpoint whose networks the run starts from (:meth:`Agent.init_from`);
+    they must fit this agent, config and env, which is checked here on an agent built for
+    the purpose."""
     if steps <= 0:
         raise UsageError(f"--steps must be a positive number of env steps, got {steps}")
     if steps > MAX_STEPS:
@@ -287,6 +296,9 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                                    probe.action_space))
         problem = problem or _learned_info_problem(agent, config, probe)
         problem = problem or residual_problem(config, probe.action_space)
+        init_record = None
+        if not problem and init is not None:
+            problem, init_record = _init_problem(Path(init), agent, config, probe, seed)
         env_id = probe.spec.id if probe.spec else env
         threshold = probe.spec.reward_threshold if probe.spec else None
         if not problem:
@@ -332,7 +344,37 @@ def prepare_run(agent: str, env: str, steps: int, seed: int = 0,
                    threshold=threshold, controller_maker=controller_maker, envs=envs, device=device,
                    vector=vector, env_options=dict(env_options or {}),
                    env_imports=tuple(env_imports), vector_kwargs=dict(vector_kwargs or {}),
-                   resume=resume)
+                   resume=resume, init=Path(init) if init is not None else None,
+                   init_record=init_record)
+
+
+# Config fields that change what a network of the same shapes computes (its nonlinearity,
+# how its input is scaled, what its output means): a run started from a checkpoint keeps them.
+INIT_MUST_MATCH = ("activation", "normalize_obs", "clip_obs", "residual", "residual_scale",
+                   "policy_blocks")
+
+
+def _init_problem(path: Path, agent: str, config: Any, probe: gym.Env,
+                  seed: int) -> tuple[str | None, dict[str, Any] | None]:
+    """Why the checkpoint at ``path`` cannot start this run (None if it can), and what
+    config.json records of it. Another agent's checkpoint is fine where its networks fit
+    (PPO's for Safeguard); the check loads them into an agent built only for it."""
+    payload = load_checkpoint(path)  # a UsageError if it is not a readable checkpoint
+    where = (f"--init {str(path)!r} ({payload['agent']}, {payload['steps']:,} steps on "
+             f"{payload['env_setup']['name']})")
+    ours = config_to_dict(config)
+    for key in INIT_MUST_MATCH:
+        if key in ours and key in payload["config"] and payload["config"][key] != ours[key]:
+            return (f"{where}: its {key} is {payload['config'][key]!r} and this run's "
+                    f"{ours[key]!r}, so its networks would compute something else here: "
+                    f"--set {key}={payload['config'][key]}"), None
+    trial = AGENTS[agent](probe.observation_space, probe.action_space, config, seed)
+    try:
+        trial.init_from(payload["state"])
+    except ValueError as exc:
+        return f"{where}: {exc}", None
+    return None, {"checkpoint": str(path.resolve()), "agent": payload["agent"],
+                  "steps": payload["steps"], "env": payload["env_setup"]}
 
 
 @dataclass
@@ -428,6 +470,8 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     agent = AGENTS[spec.agent](env.single_observation_space, env.single_action_space,
                                spec.config, spec.seed, device=spec.device)
     agent.use_envs(spec.envs)
+    if spec.init is not None and resumed is None:  # a resume restores everything it needs
+        agent.init_from(load_checkpoint(spec.init)["state"])
     env.single_action_space.seed(spec.seed)
 
     # Each CSV is flushed with its header and at every evaluation: a run killed outright
@@ -676,6 +720,8 @@ def _write_config(spec: RunSpec, config_dict: dict[str, Any]) -> None:
         "eval_every": spec.eval_every,
         "eval_episodes": spec.eval_episodes, "eval_seed": EVAL_SEED,
         "reward_threshold": spec.threshold, "config": config_dict,
+        # Where its networks started, when not from scratch (train --init).
+        "init": spec.init_record,
         # Another CPU type can train the same seed to another policy: say which ran this.
         "kernels": kernel_record()}, indent=2) + "\n")
 

@@ -159,6 +159,38 @@ class Agent(ABC):
         self.load_extra_state(state.get("extra", {}))
 
 
+    # ``train --init``: the old run's normalisation statistics count as this many observations.
+    INIT_STATISTICS_WEIGHT: ClassVar[float] = 10_000.0
+
+    def init_from(self, state: dict[str, Any]) -> None:
+        """Start from another run's networks (a checkpoint's ``state``): every network is
+        loaded, and the normalisation statistics where the agent has them
+        (:meth:`~safedrl.normalization.Normalizer.start_from`). The optimizers, step counters
+        and any multiplier start fresh: this is a new run, not a resumed one. A ValueError
+        says which network is missing or does not fit."""
+        modules = self.modules()
+        saved = state.get("modules", {})
+        missing = sorted(set(modules) - set(saved))
+        if missing:
+            raise ValueError(f"the checkpoint has no network {', '.join(missing)} "
+                             f"(it holds {', '.join(sorted(saved)) or 'none'})")
+        for key, module in modules.items():
+            own = module.state_dict()
+            theirs = saved[key]
+            unfit = sorted(k for k in set(own) | set(theirs)
+                           if k not in own or k not in theirs or own[k].shape != theirs[k].shape)
+            if unfit:
+                k = unfit[0]
+                shapes = (f"{tuple(theirs[k].shape) if k in theirs else 'absent'} in the "
+                          f"checkpoint, {tuple(own[k].shape) if k in own else 'absent'} here")
+                raise ValueError(f"network {key!r} does not fit the checkpoint's: {k} is "
+                                 f"{shapes} (another env, topology or agent config?)")
+            module.load_state_dict(theirs)
+        normalizer = getattr(self, "normalizer", None)
+        if normalizer is not None and normalizer.active:
+            normalizer.start_from(state.get("extra", {}), self.INIT_STATISTICS_WEIGHT)
+
+
 def obs_tensor(obs: Any, device: torch.device | None = None) -> torch.Tensor:
     """One observation as a float32 batch of one, on ``device`` (default the CPU)."""
     x = torch.as_tensor(np.asarray(obs, dtype=np.float32)).unsqueeze(0)

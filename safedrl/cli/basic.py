@@ -26,6 +26,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--resume", metavar="RUN_DIR",
                    help="go on with an interrupted run (Ctrl-C, SIGTERM, kill -9) from its last "
                    "evaluation to its budget, with the settings its config.json recorded")
+    t.add_argument("--init", metavar="CHECKPOINT",
+                   help="start from this checkpoint's networks (and normalisation statistics) "
+                   "instead of from scratch, e.g. a policy trained on an easier setting of the "
+                   "env; optimizers and counters start fresh, and the budget is this run's own")
     t.add_argument("--seed", type=int, default=0)
     add_training_options(t, "--steps")
     add_env_options(t)
@@ -125,6 +129,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             ("AGENT", args.agent), ("ENV", args.env), ("--steps", args.steps),
             ("--set", args.sets), ("--env-set", args.env_sets), ("--import", args.imports),
             ("--preset", args.preset), ("--out", args.out), ("--seed", args.seed != 0),
+            ("--init", args.init),
             ("--envs", args.envs != 1), ("--vector", args.vector != "auto"),
             ("--device", args.device != "cpu"), ("--eval-every", args.eval_every),
             ("--eval-episodes", args.eval_episodes != 10)) if value]
@@ -141,7 +146,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                        eval_episodes=args.eval_episodes, progress=not args.quiet,
                        tensorboard=not args.no_tensorboard, envs=args.envs,
                        device=args.device, vector=args.vector,
-                       env_options=env_sets(args.env_sets), imports=args.imports)
+                       env_options=env_sets(args.env_sets), imports=args.imports,
+                       init=args.init)
     return _report(train(spec), spec)
 
 
