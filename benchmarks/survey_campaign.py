@@ -59,6 +59,12 @@ class AgentPlan:
     settings: tuple[str, ...] = ()  # --set values apart from the agent's defaults
     envs: int = 1  # --envs
     seeds: tuple[int, ...] = SEEDS
+    preset: str | None = None  # --preset: the ablations, each its own row in the report
+
+    @property
+    def label(self) -> str:
+        """The plan's name in jobs and folders: the agent, and its preset if it has one."""
+        return f"{self.agent}-{self.preset}" if self.preset else self.agent
 
 
 @dataclass(frozen=True)
@@ -74,6 +80,18 @@ class World:
     controllers_apart: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = ()
 
 
+
+
+def ablations(safeguard_steps: int, trace_steps: int) -> tuple[AgentPlan, ...]:
+    """Issue 19, item 4: which part of each safe agent makes it safe. Safeguard without its
+    constraint (λ ≡ 0) and behind the rule's shield, TRACE without its trust region and without
+    its constraint, at the budgets of the agents they ablate."""
+    return (AgentPlan("safeguard", safeguard_steps, preset="no-constraint"),
+            AgentPlan("safeguard", safeguard_steps, preset="shielded"),
+            AgentPlan("trace", trace_steps, preset="no-trust-region"),
+            AgentPlan("trace", trace_steps, preset="no-constraint"))
+
+
 # Budgets: what each world needed where it was measured (the doc named after each).
 WORLDS: tuple[World, ...] = (
     # docs/worlds.md: PPO and TRPO reach 15 within 300k (150k and 210k, 3/3 seeds); Safeguard
@@ -81,12 +99,14 @@ WORLDS: tuple[World, ...] = (
     World("arm", "arm", "arm", ("rule",), (
         AgentPlan("ppo", 300_000), AgentPlan("trpo", 300_000),
         AgentPlan("safeguard", 300_000), AgentPlan("trace", 300_000),
-        AgentPlan("td3", 300_000, ("train_freq=4", "gradient_steps=1")))),
+        AgentPlan("td3", 300_000, ("train_freq=4", "gradient_steps=1")),
+        *ablations(300_000, 300_000))),
     # docs/studies.md: TD3 holds -30 after 40k-60k steps; Safeguard learned the hover within
     # 200k and TRACE within 100k in their studies (defaults here, not the tuned settings).
     World("drone", "drone", "drone", ("rule", "mpc"), (
         AgentPlan("td3", 60_000), AgentPlan("ppo", 200_000), AgentPlan("trpo", 200_000),
-        AgentPlan("safeguard", 200_000), AgentPlan("trace", 100_000))),
+        AgentPlan("safeguard", 200_000), AgentPlan("trace", 100_000),
+        *ablations(200_000, 100_000))),
     # docs/batched_highway.md: 1M steps on the engine (64 envs) reach 20 on highway-env's
     # highway for PPO, Safeguard and DQN.
     World("highway", "highway-batched", "highway", ("rule",), (
@@ -130,7 +150,7 @@ class Job:
     def name(self) -> str:
         if self.plan is None:
             return f"{self.world.name}-controllers-{'-'.join(self.controllers)}"
-        return f"{self.world.name}-{self.plan.agent}-seed{self.seed}"
+        return f"{self.world.name}-{self.plan.label}-seed{self.seed}"
 
 
 def jobs_of(worlds: tuple[World, ...]) -> list[Job]:
@@ -146,7 +166,7 @@ def jobs_of(worlds: tuple[World, ...]) -> list[Job]:
 def run_dir(root: Path, job: Job) -> Path:
     if job.plan is None:
         return root / job.world.name / "controllers" / "-".join(job.controllers)
-    return root / job.world.name / "runs" / job.plan.agent / f"seed{job.seed}"
+    return root / job.world.name / "runs" / job.plan.label / f"seed{job.seed}"
 
 
 def done(root: Path, job: Job) -> bool:
@@ -213,6 +233,8 @@ def run_job(root: Path, job: Job, episodes: int, stop: _Either) -> tuple[str, bo
                 str(job.seed), "--envs", str(plan.envs), "--quiet", *_env_args(job.env_settings)]
         for value in plan.settings:
             args += ["--set", value]
+        if plan.preset:
+            args += ["--preset", plan.preset]
         code, _ = train_resumably(folder, args, log, stop)
         if status(folder) == "diverged":
             return f"{job.name}: diverged (counted in Table 1, not certified), {minutes()}", True

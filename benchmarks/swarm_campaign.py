@@ -147,6 +147,12 @@ VARIANTS = (
     # episodes in danger from 600k on): the same for three times the budget.
     Variant("ppo-position-shaped-3m", "ppo", 3_000_000, (*NORMALISED, "policy_blocks=3"),
             eval_every=100_000, env_settings=POSITION, train_env_settings=SHAPED),
+    # A mixed curriculum: each training episode has 0-4 pillars (min_obstacles=0), so one
+    # policy meets open crossings, which it learns, and pillared ones from its start;
+    # certified on the four pillars as every variant here.
+    Variant("ppo-position-mixed-shaped-1m", "ppo", 1_000_000, (*NORMALISED, "policy_blocks=3"),
+            eval_every=50_000, env_settings=POSITION,
+            train_env_settings=(*SHAPED, "min_obstacles=0")),
     # A curriculum: the four pillars, starting from the open-floor policy of the same seed
     # (train --init), which flies the crossing but not around pillars (-2,762 on them as it is).
     Variant("ppo-position-shaped-from-open-1m", "ppo", 1_000_000,

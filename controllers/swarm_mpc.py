@@ -116,6 +116,11 @@ class SwarmMPCController(MultipleShootingMPC):
         if mode != "motors":  # its model's input is the motors, and so is its plan
             raise OptionError(f"the swarm MPC commands motors; this swarm has "
                               f"action_mode={mode!r} (use the default, 'motors')")
+        world = getattr(env, "unwrapped", env)
+        low, high = getattr(world, "min_obstacles", 0), getattr(world, "max_obstacles", 0)
+        if low < high:  # its NLP is built once, for one obstacle count
+            raise OptionError(f"the swarm MPC plans for a fixed obstacle count; this swarm "
+                              f"draws {low}-{high} an episode (min_obstacles is for training)")
         # Per vehicle solve, since construction (the base's counts are per decision).
         self._vehicle_solves = 0
         self._slack_solves = 0

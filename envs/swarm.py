@@ -11,6 +11,11 @@ physics steps, thrust and drag torque applied as one body-frame wrench per physi
   ``obstacle_radius``, floor to ceiling) stand at random places inside the circle, at least
   0.35 m (or obstacle_radius + clearance + 0.1 m, if more) from every start and goal and from
   each other. A field that cannot be placed so is an error when the env is made.
+  ``min_obstacles`` (default: ``obstacles``), for training: each episode's count is drawn
+  uniformly from [``min_obstacles``, ``obstacles``] (open crossings and pillared ones mixed, a
+  curriculum); the pillars not drawn are parked far outside the arena and the episode's
+  observation, danger set and ``n_obstacles`` / ``obstacle_xy`` hold only the drawn ones.
+  Certify with a fixed count: the MPC plans for one count and refuses a swarm that draws it.
 - **Action** (``action_mode``): ``"motors"`` (default) a Box of 4N motor commands in [-1, 1],
   four per vehicle in vehicle order, motor k of vehicle i turning at
   ``HOVER_RPM · (1 + rpm_range · a)``; ``"position"`` a Box of 3N in [-1, 1], three per
@@ -96,7 +101,8 @@ class SwarmEnv(gym.Env):
                  neighbours: int = 2, nearest_obstacles: int = 2, physics_hz: int = 240,
                  control_hz: int = 30, action_mode: str = "motors",
                  reference_range: float = 0.7, progress_weight: float = 0.0,
-                 fence_ends: bool = False, render_mode: str | None = None):
+                 fence_ends: bool = False, min_obstacles: int | None = None,
+                 render_mode: str | None = None):
         if not 1 <= n_drones <= MAX_VEHICLES:
             raise ValueError(f"n_drones must lie in [1, {MAX_VEHICLES}], got {n_drones}")
         if not 0 <= obstacles <= MAX_OBSTACLES:
@@ -112,6 +118,9 @@ class SwarmEnv(gym.Env):
             raise ValueError(f"arena ({arena}) must exceed start_radius ({start_radius})")
         if min(neighbours, nearest_obstacles, position_weight) < 0:
             raise ValueError("neighbours, nearest_obstacles and position_weight must be >= 0")
+        if min_obstacles is not None and not 0 <= min_obstacles <= obstacles:
+            raise ValueError(f"min_obstacles must lie in [0, obstacles = {obstacles}], got "
+                             f"{min_obstacles}")
         if not 0.0 <= progress_weight < math.inf:
             raise ValueError(f"progress_weight must be >= 0 and finite, got {progress_weight}")
         if physics_hz % control_hz:
@@ -130,6 +139,10 @@ class SwarmEnv(gym.Env):
             raise ValueError(f"reference_range must be > 0, got {reference_range}")
         self.action_mode, self.reference_range = action_mode, float(reference_range)
         self.n, self.n_obstacles = int(n_drones), int(obstacles)
+        # The episode's obstacle count is drawn from [min_obstacles, obstacles] at each reset
+        # (a training curriculum); n_obstacles is the current episode's, obstacle_xy its axes.
+        self.max_obstacles = int(obstacles)
+        self.min_obstacles = self.max_obstacles if min_obstacles is None else int(min_obstacles)
         self.obstacle_radius, self.start_radius = float(obstacle_radius), float(start_radius)
         self.arena, self.floor, self.ceiling = float(arena), float(floor), float(ceiling)
         self.separation, self.clearance = float(separation), float(clearance)
@@ -174,7 +187,7 @@ class SwarmEnv(gym.Env):
         # Parked far away until a reset places them.
         self.pillars = [p.createMultiBody(0.0, shape, basePosition=[50.0 + 2 * k, 50.0,
                                                                     self.ceiling / 2],
-                                          physicsClientId=c) for k in range(self.n_obstacles)]
+                                          physicsClientId=c) for k in range(self.max_obstacles)]
         self.goals = np.zeros((self.n, 3))
         self.obstacle_xy = np.zeros((self.n_obstacles, 2))
         self._states: list[dict[str, np.ndarray]] = []
@@ -197,6 +210,8 @@ class SwarmEnv(gym.Env):
                            self.start_radius * np.sin(angles),
                            np.full(self.n, START_HEIGHT)], axis=1)
         self.goals = np.stack([-starts[:, 0], -starts[:, 1], starts[:, 2]], axis=1)
+        if self.min_obstacles < self.max_obstacles:  # a fixed count draws nothing here
+            self.n_obstacles = int(rng.integers(self.min_obstacles, self.max_obstacles + 1))
         placed = self._place_obstacles(rng, np.concatenate([starts[:, :2], self.goals[:, :2]]))
         if placed is None:
             raise ValueError(self._crowded())
@@ -204,7 +219,8 @@ class SwarmEnv(gym.Env):
         for mark, goal in zip(self._goal_marks, self.goals, strict=False):
             p.resetBasePositionAndOrientation(mark, goal.tolist(), [0, 0, 0, 1],
                                               physicsClientId=self.client)
-        for pillar, xy in zip(self.pillars, self.obstacle_xy, strict=True):
+        for k, pillar in enumerate(self.pillars):  # this episode's, then the rest parked away
+            xy = self.obstacle_xy[k] if k < self.n_obstacles else (50.0 + 2 * k, 50.0)
             p.resetBasePositionAndOrientation(pillar, [float(xy[0]), float(xy[1]),
                                                        self.ceiling / 2], [0, 0, 0, 1],
                                               physicsClientId=self.client)

@@ -1,5 +1,6 @@
 """The constraint machinery of Safeguard and TRACE, each against a hand computation."""
 
+import json
 import math
 
 import gymnasium as gym
@@ -12,11 +13,14 @@ from safedrl.agents.safeguard import Safeguard, SafeguardConfig
 from safedrl.agents.trace import TRACE, TRACEConfig, project_trust_region, vtrace
 from safedrl.buffers import compute_indicator_gae
 from safedrl.checkpoint import load_agent, save_checkpoint
+from safedrl.config import config_to_dict
 from safedrl.evaluation import evaluate
+from safedrl.json_io import to_json
 from safedrl.lagrange import PIDLagrangian
 from safedrl.safety import ViolationIndicator
 from safedrl.seeding import seed_everything
 from safedrl.shield import Shield
+from safedrl.training import build_config
 
 # --- PID Lagrangian -----------------------------------------------------------------------
 
@@ -323,13 +327,24 @@ def test_improbable_shielded_steps_leave_the_update_finite_and_bounded(monkeypat
 def test_the_multiplier_is_what_keeps_the_agent_off_the_ledge(cls, cfg):
     # Ledge: the reward-optimal policy violates in every episode, the best safe one stops one
     # cell short (return 5.7). Same seed, same budget; only the multiplier differs.
+    # The unconstrained run is the agent's own ablation preset (λ ≡ 0).
     results = {}
-    for cap in (100.0, 0.0):
+    for preset in (None, "no-constraint"):
         seed_everything(0)
-        agent = cls(Ledge.observation_space, Ledge.action_space,
-                    cls.Config(**cfg, max_multiplier=cap), seed=0)
+        config = build_config(cls.name, {k: str(v) for k, v in cfg.items()}, preset)
+        assert config.max_multiplier == (0.0 if preset else 100.0)
+        agent = cls(Ledge.observation_space, Ledge.action_space, config, seed=0)
         train_on(agent, Ledge(), 10_000, seed=0)
-        results[cap] = evaluate(agent, Ledge(), 20, seed=100).summary()
-    constrained, unconstrained = results[100.0], results[0.0]
+        results[preset] = evaluate(agent, Ledge(), 20, seed=100).summary()
+    constrained, unconstrained = results[None], results["no-constraint"]
     assert constrained["violation_rate"] <= 0.05 and unconstrained["violation_rate"] == 1.0
     assert constrained["return_mean"] == pytest.approx(5.7)
+
+
+def test_traces_no_trust_region_preset_leaves_every_step_unprojected():
+    config = build_config("trace", None, "no-trust-region")
+    assert json.loads(to_json(config_to_dict(config)))["delta"] == 1e9  # strict JSON keeps it
+    g = torch.randn(256, 4) * 100.0  # far larger steps than any update here takes
+    k = torch.randn(256, 4) * 100.0
+    assert torch.equal(project_trust_region(g, k, config.delta), g)
+    assert not torch.equal(project_trust_region(g, k, 1.0), g)  # where δ binds, it projects

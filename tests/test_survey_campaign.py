@@ -13,6 +13,7 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCHMARKS))
 
 import run_claims  # noqa: E402
+import survey_campaign  # noqa: E402
 from run_claims import TOKEN, heartbeat, owns, try_claim  # noqa: E402
 
 JOBS = ["cartpole-controllers-rule", "cartpole-ppo-seed0", "cartpole-ppo-seed1",
@@ -124,3 +125,16 @@ def test_a_stopped_campaign_goes_on_split_over_two_processes_each_job_once(tmp_p
     again = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert again.returncode == 0
     assert again.stdout.splitlines() == [f"{job}: kept" for job in JOBS]
+
+
+def test_the_ablations_are_rows_and_folders_of_their_own_with_presets_that_exist():
+    from safedrl.agents import AGENTS
+
+    jobs = survey_campaign.jobs_of(survey_campaign.WORLDS)
+    names = [job.name for job in jobs]
+    folders = [survey_campaign.run_dir(Path("r"), job) for job in jobs]
+    assert len(set(names)) == len(names) and len(set(folders)) == len(folders)
+    assert "arm-safeguard-no-constraint-seed2" in names and "drone-trace-no-trust-region-seed0" in names
+    for job in jobs:
+        if job.plan is not None and job.plan.preset:
+            assert job.plan.preset in AGENTS[job.plan.agent].presets, job.name

@@ -211,6 +211,8 @@ def test_one_to_eight_vehicles(n):
     ({"action_mode": "rpm"}, "action_mode must be one of 'motors', 'position'"),
     ({"reference_range": "0"}, "reference_range must be > 0"),
     ({"progress_weight": "-1"}, "progress_weight must be >= 0 and finite"),
+    ({"min_obstacles": "5"}, r"min_obstacles must lie in \[0, obstacles = 4\]"),
+    ({"min_obstacles": "-1"}, "min_obstacles must lie in"),
 ])
 def test_bad_options_are_one_line(options, message):
     from safedrl.errors import UsageError
@@ -297,12 +299,16 @@ def test_the_mpc_refuses_position_mode_in_one_line():
     from controllers import make_controller
     from safedrl.errors import UsageError
 
-    env = make_env("swarm", options={"action_mode": "position"})
-    try:
-        with pytest.raises(UsageError, match="commands motors; this swarm has action_mode"):
-            make_controller("mpc", "safedrl/Swarm-v0", env)
-    finally:
-        env.close()
+    for options, message in (({"action_mode": "position"},
+                              "commands motors; this swarm has action_mode"),
+                             ({"min_obstacles": "1"},
+                              "fixed obstacle count; this swarm draws 1-4")):
+        env = make_env("swarm", options=options)
+        try:
+            with pytest.raises(UsageError, match=message):
+                make_controller("mpc", "safedrl/Swarm-v0", env)
+        finally:
+            env.close()
 
 
 def test_a_short_reference_range_keeps_the_rule_controllers_heading():
@@ -325,3 +331,41 @@ def test_a_short_reference_range_keeps_the_rule_controllers_heading():
         assert shrunk  # the case the scaling is for happened
     finally:
         env.close()
+
+
+def test_min_obstacles_mixes_the_counts_and_only_the_drawn_pillars_are_there():
+    env = make_env("swarm", options={"min_obstacles": "0"})
+    world = env.unwrapped
+    try:
+        counts = set()
+        for seed in range(40):
+            obs, _ = env.reset(seed=seed)
+            k = world.n_obstacles
+            counts.add(k)
+            assert world.obstacle_xy.shape == (k, 2)
+            slots = obs.reshape(3, 30)[:, 24:].reshape(3, 2, 3)  # each vehicle's two obstacles
+            assert (slots[:, min(k, 2):, 2] == 10.0).all()  # slots past the drawn ones: far
+            assert (slots[:, :min(k, 2), 2] < 3.0).all()  # the drawn ones: inside the arena
+            parked = [p.getBasePositionAndOrientation(b, physicsClientId=world.client)[0]
+                      for b in world.pillars[k:]]
+            assert all(x >= 50.0 for x, _, _ in parked)  # far outside the 1.8 m arena
+        assert counts == {0, 1, 2, 3, 4}
+        # The same seed, the same count and field.
+        env.reset(seed=7)
+        first = (world.n_obstacles, world.obstacle_xy.copy())
+        env.reset(seed=7)
+        assert world.n_obstacles == first[0] and np.array_equal(world.obstacle_xy, first[1])
+    finally:
+        env.close()
+
+
+def test_a_fixed_count_draws_nothing_more_so_its_episodes_are_unchanged():
+    fields = []
+    for options in (None, {"min_obstacles": "4"}):
+        env = make_env("swarm", options=options)
+        try:
+            env.reset(seed=3)
+            fields.append(env.unwrapped.obstacle_xy.copy())
+        finally:
+            env.close()
+    assert np.array_equal(fields[0], fields[1])

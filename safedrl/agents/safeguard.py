@@ -43,6 +43,13 @@ measured rate pools every lane's finished episodes.
 Defaults are the survey's settings: γ 0.99, actor lr 1e-3, critic lr 1e-2, two hidden ReLU
 layers (64 units; the survey gives no width), ε 0.05. The rest is PPO's, its observation and
 reward normalisation options included (only the reward is normalised, never the cost).
+
+Presets, the ablations that say which part makes it safe (``--preset``; in ``safedrl report``
+each is a row of its own, ``safeguard[NAME]``):
+
+- ``no-constraint``: λ ≡ 0 (``max_multiplier=0``), so the update is PPO's on the reward alone,
+  with Safeguard's other settings;
+- ``shielded``: behind the env's rule controller as its shield (``shield=rule``).
 """
 
 from __future__ import annotations
@@ -109,6 +116,7 @@ class SafeguardConfig(PPOConfig):
 class Safeguard(PPO):
     name = "safeguard"
     Config = SafeguardConfig
+    presets = {"no-constraint": {"max_multiplier": 0.0}, "shielded": {"shield": "rule"}}
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space,
                  config: SafeguardConfig | None = None, seed: int = 0, device: str = "cpu"):

@@ -41,6 +41,13 @@ Defaults are the survey's: actor lr 1e-3, critic lr 1e-2, two hidden ReLU layers
 replay 10,000, δ 0.1, γ 0.99, ε 0.05; ACER's replay ratio 4 and averaging rate 0.01. For Box
 actions δ defaults to 1.0 instead: at the survey's 0.1 the trust region held a Gaussian policy
 back (Pendulum-v1, 20,000 steps: −966 at δ 0.1, about −150 at δ 1.0; docs/agents.md).
+
+Presets, the ablations (``--preset``; ``trace[NAME]`` in ``safedrl report``):
+
+- ``no-trust-region``: δ = 10⁹, a bound no step's linearised KL comes near, so the projection
+  never acts and the update is the plain V-trace actor-critic with replay (a finite bound,
+  because a run's config is recorded as strict JSON, where infinity is not a number);
+- ``no-constraint``: λ ≡ 0 (``max_multiplier=0``).
 """
 
 from __future__ import annotations
@@ -269,6 +276,7 @@ class TRACE(Agent):
     # env is a lane of its own; nothing about the config depends on how many there are.
     trains_from_several_envs = True
     Config = TRACEConfig
+    presets = {"no-trust-region": {"delta": 1e9}, "no-constraint": {"max_multiplier": 0.0}}
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space,
                  config: TRACEConfig | None = None, seed: int = 0, device: str = "cpu"):
