@@ -247,10 +247,13 @@ def main() -> int:
         parser.error(f"unknown variant(s) {', '.join(sorted(unknown))}")
     variants = [v for v in VARIANTS if v.label in wanted]
     if args.stage in ("train", "all"):
-        todo = [(v, s) for v in variants for s in v.seeds]
-        with ThreadPoolExecutor(args.jobs) as pool:
-            for line in pool.map(lambda job: train_one(*job), todo):
-                print(line, flush=True)
+        # The runs that start from another's checkpoint (init_from) after all the others.
+        for later in (False, True):
+            todo = [(v, s) for v in variants for s in v.seeds
+                    if (v.init_from is not None) == later]
+            with ThreadPoolExecutor(args.jobs) as pool:
+                for line in pool.map(lambda job: train_one(*job), todo):
+                    print(line, flush=True)
     if args.stage in ("certify", "all"):
         for line in certify(variants, args.episodes, args.eval_envs, args.name):
             print(line, flush=True)

@@ -35,6 +35,10 @@ def test_the_new_agent_decides_as_the_old_one_and_starts_its_own_count():
     for obs in rng.normal(size=(50, 4)) * 3:  # statistics away from the identity's
         old.act(obs.astype(np.float32), explore=True)
     old.updates = 7
+    loss = sum(p.sum() for p in old.net.parameters())  # one Adam step: state to not carry over
+    loss.backward()
+    old.optimizer.step()
+    assert old.optimizer.state_dict()["state"]
     new = _agent("ppo", env, seed=2, normalize_obs=True)
     new.init_from(old.state_dict())
     probe = rng.normal(size=(200, 4)).astype(np.float32)

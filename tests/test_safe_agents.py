@@ -344,6 +344,8 @@ def test_the_multiplier_is_what_keeps_the_agent_off_the_ledge(cls, cfg):
 def test_traces_no_trust_region_preset_leaves_every_step_unprojected():
     config = build_config("trace", None, "no-trust-region")
     assert json.loads(to_json(config_to_dict(config)))["delta"] == 1e9  # strict JSON keeps it
+    box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    assert TRACE(box, box, config).delta == 1e9  # the agent uses the preset's bound
     g = torch.randn(256, 4) * 100.0  # far larger steps than any update here takes
     k = torch.randn(256, 4) * 100.0
     assert torch.equal(project_trust_region(g, k, config.delta), g)

@@ -138,3 +138,21 @@ def test_the_ablations_are_rows_and_folders_of_their_own_with_presets_that_exist
     for job in jobs:
         if job.plan is not None and job.plan.preset:
             assert job.plan.preset in AGENTS[job.plan.agent].presets, job.name
+
+
+def test_an_ablation_job_trains_with_its_preset(tmp_path, monkeypatch):
+    calls = []
+
+    def fake_train(folder, args, log, stop):
+        calls.append(args)
+        return 1, 0.0  # as a run that stopped: nothing to certify
+
+    monkeypatch.setattr(survey_campaign, "train_resumably", fake_train)
+    job = next(j for j in survey_campaign.jobs_of(survey_campaign.WORLDS)
+               if j.name == "arm-safeguard-shielded-seed1")
+    line, ok = survey_campaign.run_job(tmp_path, job, 3, None)
+    assert not ok and "training stopped" in line
+    args = calls[0]
+    assert args[:2] == ["safeguard", "arm"] and args[args.index("--seed") + 1] == "1"
+    assert args[args.index("--preset") + 1] == "shielded"
+    assert survey_campaign.run_dir(tmp_path, job).parent.name == "safeguard-shielded"

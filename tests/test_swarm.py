@@ -360,12 +360,14 @@ def test_min_obstacles_mixes_the_counts_and_only_the_drawn_pillars_are_there():
 
 
 def test_a_fixed_count_draws_nothing_more_so_its_episodes_are_unchanged():
-    fields = []
+    # Seed 3's field as the env drew it before min_obstacles existed (commit c86ef6c): a draw
+    # added to a fixed count's reset would move every pillar of every seeded episode.
+    before = [[0.184894456177, -0.55391440636], [-0.782917226697, 0.103650422488],
+              [-0.313717680385, 0.255477837983], [-0.320396136534, -0.911731481243]]
     for options in (None, {"min_obstacles": "4"}):
         env = make_env("swarm", options=options)
         try:
             env.reset(seed=3)
-            fields.append(env.unwrapped.obstacle_xy.copy())
+            np.testing.assert_allclose(env.unwrapped.obstacle_xy, before, atol=1e-9)
         finally:
             env.close()
-    assert np.array_equal(fields[0], fields[1])
