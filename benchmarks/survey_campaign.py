@@ -80,8 +80,6 @@ class World:
     controllers_apart: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = ()
 
 
-
-
 def ablations(safeguard_steps: int, trace_steps: int) -> tuple[AgentPlan, ...]:
     """Issue 19, item 4: which part of each safe agent makes it safe. Safeguard without its
     constraint (λ ≡ 0) and behind the rule's shield, TRACE without its trust region and without

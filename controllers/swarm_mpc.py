@@ -120,7 +120,8 @@ class SwarmMPCController(MultipleShootingMPC):
         low, high = getattr(world, "min_obstacles", 0), getattr(world, "max_obstacles", 0)
         if low < high:  # its NLP is built once, for one obstacle count
             raise OptionError(f"the swarm MPC plans for a fixed obstacle count; this swarm "
-                              f"draws {low}-{high} pillars per episode (min_obstacles is for training)")
+                              f"draws {low}-{high} pillars per episode (min_obstacles is for "
+                              "training)")
         # Per vehicle solve, since construction (the base's counts are per decision).
         self._vehicle_solves = 0
         self._slack_solves = 0

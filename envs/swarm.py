@@ -91,6 +91,11 @@ START_HEIGHT = 1.0  # m
 OBSTACLE_GAP = 0.35  # m, an obstacle's axis from every start, goal and other axis
 
 
+def _parked(k: int) -> tuple[float, float]:
+    """Where pillar k waits while no episode uses it: far outside any arena, apart."""
+    return 50.0 + 2 * k, 50.0
+
+
 class SwarmEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
@@ -185,8 +190,7 @@ class SwarmEnv(gym.Env):
         shape = p.createCollisionShape(p.GEOM_CYLINDER, radius=self.obstacle_radius,
                                        height=self.ceiling, physicsClientId=c)
         # Parked far away until a reset places them.
-        self.pillars = [p.createMultiBody(0.0, shape, basePosition=[50.0 + 2 * k, 50.0,
-                                                                    self.ceiling / 2],
+        self.pillars = [p.createMultiBody(0.0, shape, basePosition=[*_parked(k), self.ceiling / 2],
                                           physicsClientId=c) for k in range(self.max_obstacles)]
         self.goals = np.zeros((self.n, 3))
         self.obstacle_xy = np.zeros((self.n_obstacles, 2))
@@ -220,7 +224,7 @@ class SwarmEnv(gym.Env):
             p.resetBasePositionAndOrientation(mark, goal.tolist(), [0, 0, 0, 1],
                                               physicsClientId=self.client)
         for k, pillar in enumerate(self.pillars):  # this episode's, then the rest parked away
-            xy = self.obstacle_xy[k] if k < self.n_obstacles else (50.0 + 2 * k, 50.0)
+            xy = self.obstacle_xy[k] if k < self.n_obstacles else _parked(k)
             p.resetBasePositionAndOrientation(pillar, [float(xy[0]), float(xy[1]),
                                                        self.ceiling / 2], [0, 0, 0, 1],
                                               physicsClientId=self.client)

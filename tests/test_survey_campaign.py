@@ -134,7 +134,8 @@ def test_the_ablations_are_rows_and_folders_of_their_own_with_presets_that_exist
     names = [job.name for job in jobs]
     folders = [survey_campaign.run_dir(Path("r"), job) for job in jobs]
     assert len(set(names)) == len(names) and len(set(folders)) == len(folders)
-    assert "arm-safeguard-no-constraint-seed2" in names and "drone-trace-no-trust-region-seed0" in names
+    assert "arm-safeguard-no-constraint-seed2" in names
+    assert "drone-trace-no-trust-region-seed0" in names
     for job in jobs:
         if job.plan is not None and job.plan.preset:
             assert job.plan.preset in AGENTS[job.plan.agent].presets, job.name

@@ -158,7 +158,6 @@ class Agent(ABC):
                 opt.load_state_dict(state["optimizers"][key])
         self.load_extra_state(state.get("extra", {}))
 
-
     # ``train --init``: the old run's normalisation statistics count as this many observations.
     INIT_STATISTICS_WEIGHT: ClassVar[float] = 10_000.0
 
