@@ -142,3 +142,49 @@ def test_a_really_full_disk_is_one_line_and_exit_1(tmp_path):
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith("safedrl: error: disk full"), \
         proc.stderr
+
+
+def _spawned_children(parent: int) -> list[int]:
+    children = Path(f"/proc/{parent}/task/{parent}/children").read_text().split()
+    return [int(c) for c in children
+            if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
+
+
+def _has_loaded(pid: int, library: str) -> bool:
+    try:
+        return library in Path(f"/proc/{pid}/maps").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("stop", ["ctrl-c", "sigterm", "sigkill"])
+def test_a_stop_while_the_seed_processes_start_is_quiet(tmp_path, stop):
+    """A stop that comes while compare's training processes still import torch: a Ctrl-C at
+    the terminal reaches them too, a SIGTERM only the parent. Either way the run ends with its
+    one line and 130, and no process prints a traceback from inside its imports. After a
+    SIGKILL of the parent they end by themselves, once their imports are done."""
+    proc = subprocess.Popen(
+        [*CLI, "compare", "cartpole", "--deciders", "dqn", "--train-steps", "20000",
+         "--seeds", "2", "--workers", "2", "--episodes", "2", "--out", str(tmp_path / "c"),
+         "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True)  # its own process group: the Ctrl-C reaches only it
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:  # until both are inside their imports: numpy is loaded
+        assert proc.poll() is None, proc.communicate()
+        children = _spawned_children(proc.pid)
+        if len(children) == 2 and all(_has_loaded(c, "numpy") for c in children):
+            break
+        time.sleep(0.01)
+    assert len(children) == 2, children
+    if stop == "ctrl-c":
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        proc.send_signal(signal.SIGKILL if stop == "sigkill" else signal.SIGTERM)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == (-signal.SIGKILL if stop == "sigkill" else 130), err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    deadline = time.monotonic() + 60
+    while any(Path(f"/proc/{c}").exists() for c in children) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(Path(f"/proc/{c}").exists() for c in children), "a seed process outlived it"

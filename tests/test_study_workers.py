@@ -311,8 +311,9 @@ def test_sigterm_stops_the_seeds_trained_at_once(tmp_path):
     seeds = _worker_pids(proc.pid)
     assert len(seeds) >= 2, seeds
     proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=90)
+    out, err = proc.communicate(timeout=180)  # a hang detector: it ends in seconds unloaded
     assert proc.returncode == 130, err
+    assert "Traceback" not in err, err  # nor from a seed's process stopped in its imports
     deadline = time.time() + 30
     while any(_alive(pid) for pid in seeds) and time.time() < deadline:
         time.sleep(0.5)

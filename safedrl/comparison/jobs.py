@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, replace
+from multiprocessing import resource_tracker
 from typing import Any
 
 import gymnasium as gym
@@ -153,9 +154,21 @@ def evaluate_fixed(token: str, decider: Decider, env: gym.Env, episodes: int, se
                        {"status": "finished", "wall_s": time.perf_counter() - start})
 
 
+def _quiet_exit(signum, frame) -> None:
+    os._exit(130)
+
+
 def _worker_init(parent: int) -> None:
+    """A training process of the pool, once its imports are done. It was spawned with SIGINT
+    blocked (run_training), so that a Ctrl-C at the terminal while it still imported torch
+    did not break the imports with a traceback; it is delivered now, if one came. Outside
+    training, where it has nothing to keep (idle, starting, certifying), a SIGINT (a Ctrl-C, its
+    parent's death) ends it at once; train() installs its own handler, which heeds the first
+    stop and completes the run folder."""
     single_thread_torch()
+    signal.signal(signal.SIGINT, _quiet_exit)
     end_with_parent(parent)  # a killed parent must not leave its jobs training
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 @contextlib.contextmanager
@@ -210,8 +223,15 @@ def run_training(jobs: Sequence[TrainJob], workers: int = 1,
     with _sigterm_as_interrupt(), ProcessPoolExecutor(
             max_workers=min(workers, total), mp_context=context, initializer=_worker_init,
             initargs=(os.getpid(),)) as pool_:
-        futures: dict[Future, int] = {pool_.submit(train_and_certify, j): i
-                                      for i, j in enumerate(jobs)}
+        # The workers start (at the submits) with SIGINT blocked, and inherit that; the pool's
+        # resource tracker is started first, as its start unblocks it.
+        resource_tracker.ensure_running()
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            futures: dict[Future, int] = {pool_.submit(train_and_certify, j): i
+                                          for i, j in enumerate(jobs)}
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         pending = set(futures)
         try:
             while pending:
@@ -221,13 +241,13 @@ def run_training(jobs: Sequence[TrainJob], workers: int = 1,
                     if on_done is not None:
                         on_done(outcome, len(results), total)
         except KeyboardInterrupt:
-            # A Ctrl-C at the terminal reached the workers too; a SIGTERM, or a stop sent to
-            # this process alone (a study worker asked to stop), did not: pass it on. Training
-            # heeds the first stop and only notes later ones, so a second does not cut a run
-            # short; each worker completes its run folder, and we wait for that.
+            # Each worker is told with a SIGTERM: one in a job's training heeds it as a Ctrl-C
+            # and completes its run folder (we wait for that; training heeds the first stop and
+            # only notes later ones, such as a Ctrl-C at the terminal that reached it too); one
+            # still starting, idle or certifying has nothing to keep, and ends at once.
             for proc in list(getattr(pool_, "_processes", {}).values()):
                 with contextlib.suppress(ProcessLookupError):
-                    os.kill(proc.pid, signal.SIGINT)
+                    os.kill(proc.pid, signal.SIGTERM)
             pool_.shutdown(wait=True, cancel_futures=True)
             raise
     outcomes = [results[i] for i in range(total)]
