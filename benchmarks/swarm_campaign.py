@@ -158,6 +158,27 @@ VARIANTS = (
     Variant("ppo-position-shaped-from-open-1m", "ppo", 1_000_000,
             (*NORMALISED, "policy_blocks=3"), eval_every=50_000, env_settings=POSITION,
             train_env_settings=SHAPED, init_from="ppo-position-open-shaped-1m"),
+    # Each vehicle's observation and reference in its own goal frame (--env-set frame=goal:
+    # +x from its start to its goal), so that every turn of the layout reads the same; the
+    # rule controller flies the same there. The full mission, and one vehicle among the
+    # pillars (whether avoiding them is learnable from the nearest two at all).
+    Variant("ppo-position-goal-shaped-1m", "ppo", 1_000_000, (*NORMALISED, "policy_blocks=3"),
+            eval_every=50_000, env_settings=(*POSITION, "frame=goal"),
+            train_env_settings=SHAPED),
+    Variant("ppo-position-goal-solo-shaped-1m", "ppo", 1_000_000, NORMALISED,
+            eval_every=50_000, env_settings=(*POSITION, "frame=goal", "n_drones=1"),
+            train_env_settings=SHAPED),
+    # In the goal frame PPO leaves the hovering optimum only a little (-1,972.7): a crash in
+    # exploration costs 1000 and the rest of the episode. Behind the rule's shield an
+    # exploring policy crashes less; with Safeguard's constraint, and without it (lambda = 0:
+    # PPO's update behind the shield).
+    Variant("safeguard-shield-goal-shaped-1m", "safeguard", 1_000_000,
+            (*NORMALISED, "policy_blocks=3", "shield=rule"), eval_every=50_000,
+            env_settings=(*POSITION, "frame=goal"), train_env_settings=SHAPED),
+    Variant("safeguard-shield-no-constraint-goal-shaped-1m", "safeguard", 1_000_000,
+            (*NORMALISED, "policy_blocks=3", "shield=rule", "max_multiplier=0"),
+            eval_every=50_000, env_settings=(*POSITION, "frame=goal"),
+            train_env_settings=SHAPED),
 )
 
 

@@ -31,6 +31,15 @@ physics steps, thrust and drag torque applied as one body-frame wrench per physi
   first), the horizontal offset to the obstacle's axis (2) and the distance to its surface (1).
   Missing entries (fewer vehicles or obstacles than slots) read as far away: offset (0, 0)
   and distance 10 m. So ``N · (12 + 6·neighbours + 3·nearest_obstacles)`` numbers.
+- **Frame** (``frame``): ``"world"`` (default) gives the vectors above in the world's axes.
+  ``"goal"`` (position mode only) gives each vehicle's in its own goal frame: turned about the
+  vertical so that +x points from its start to its goal (fixed for the episode), as the
+  agent-centric frame of CADRL (Chen, Liu, Everett and How 2017) does, and takes its reference in
+  that frame too. Its attitude is the tilt seen from that frame (the rotation conjugated by
+  the turn, so the yaw stays the vehicle's own) and its body rates are turned alike. The layout
+  is turned by a random angle at every reset; in the goal frame every turn of the same field
+  reads the same, so a policy need not learn that symmetry. The rule controller, which reads
+  only these vectors, flies the same in both frames.
 - **Reward**: the drone world's hover terms per vehicle, toward its own goal, summed:
   −(‖G − A_i‖ + ‖V_i‖ + ``position_weight``·‖goal_i − p_i‖); any contact gives −1000 and ends
   the episode. That step also pays the rest of the episode at its own rate (the steps left
@@ -85,6 +94,7 @@ COLLISION_REWARD = -1000.0
 EPISODE_STEPS = 300  # the registration's max_episode_steps, when the env has no spec
 MAX_VEHICLES = 8
 ACTION_MODES = ("motors", "position")
+FRAMES = ("world", "goal")
 MAX_OBSTACLES = 16
 FAR = 10.0  # m: how a missing neighbour or obstacle reads
 START_HEIGHT = 1.0  # m
@@ -94,6 +104,20 @@ OBSTACLE_GAP = 0.35  # m, an obstacle's axis from every start, goal and other ax
 def _parked(k: int) -> tuple[float, float]:
     """Where pillar k waits while no episode uses it: far outside any arena, apart."""
     return 50.0 + 2 * k, 50.0
+
+
+def _turn(angle: float) -> np.ndarray:
+    """The rotation by ``angle`` (rad) about the vertical."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _euler(rot: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw of a body-to-world rotation, as PyBullet's getEulerFromQuaternion
+    (rot = Rz(yaw) · Ry(pitch) · Rx(roll))."""
+    return np.array([math.atan2(rot[2, 1], rot[2, 2]),
+                     math.asin(max(-1.0, min(1.0, -float(rot[2, 0])))),
+                     math.atan2(rot[1, 0], rot[0, 0])])
 
 
 class SwarmEnv(gym.Env):
@@ -107,7 +131,7 @@ class SwarmEnv(gym.Env):
                  control_hz: int = 30, action_mode: str = "motors",
                  reference_range: float = 0.7, progress_weight: float = 0.0,
                  fence_ends: bool = False, min_obstacles: int | None = None,
-                 render_mode: str | None = None):
+                 frame: str = "world", render_mode: str | None = None):
         if not 1 <= n_drones <= MAX_VEHICLES:
             raise ValueError(f"n_drones must lie in [1, {MAX_VEHICLES}], got {n_drones}")
         if not 0 <= obstacles <= MAX_OBSTACLES:
@@ -142,6 +166,13 @@ class SwarmEnv(gym.Env):
                              f", got {action_mode!r}")
         if not 0.0 < reference_range < math.inf:
             raise ValueError(f"reference_range must be > 0, got {reference_range}")
+        if frame not in FRAMES:
+            raise ValueError(f"frame must be one of {', '.join(map(repr, FRAMES))}, got "
+                             f"{frame!r}")
+        if frame == "goal" and action_mode != "position":
+            raise ValueError("frame='goal' turns the position references: it needs "
+                             "action_mode='position' (motor commands are the airframe's own)")
+        self.frame = frame
         self.action_mode, self.reference_range = action_mode, float(reference_range)
         self.n, self.n_obstacles = int(n_drones), int(obstacles)
         # The episode's obstacle count is drawn from [min_obstacles, obstacles] at each reset
@@ -193,6 +224,8 @@ class SwarmEnv(gym.Env):
         self.pillars = [p.createMultiBody(0.0, shape, basePosition=[*_parked(k), self.ceiling / 2],
                                           physicsClientId=c) for k in range(self.max_obstacles)]
         self.goals = np.zeros((self.n, 3))
+        # Per vehicle, world → its observation frame (the identity in the world frame).
+        self._turns = np.repeat(np.eye(3)[None], self.n, axis=0)
         self.obstacle_xy = np.zeros((self.n_obstacles, 2))
         self._states: list[dict[str, np.ndarray]] = []
         self._goal_marks: list[int] = []
@@ -214,6 +247,9 @@ class SwarmEnv(gym.Env):
                            self.start_radius * np.sin(angles),
                            np.full(self.n, START_HEIGHT)], axis=1)
         self.goals = np.stack([-starts[:, 0], -starts[:, 1], starts[:, 2]], axis=1)
+        if self.frame == "goal":  # +x from each start toward its goal
+            heading = np.arctan2(self.goals[:, 1] - starts[:, 1], self.goals[:, 0] - starts[:, 0])
+            self._turns = np.stack([_turn(-h) for h in heading])
         if self.min_obstacles < self.max_obstacles:  # a fixed count draws nothing here
             self.n_obstacles = int(rng.integers(self.min_obstacles, self.max_obstacles + 1))
         placed = self._place_obstacles(rng, np.concatenate([starts[:, :2], self.goals[:, :2]]))
@@ -286,20 +322,24 @@ class SwarmEnv(gym.Env):
         surface = self._obstacle_surface(pos[:, :2])
         out = []
         for i, s in enumerate(self._states):
-            parts = [self.goals[i] - s["pos"], s["euler"], s["vel"], s["omega_body"]]
+            turn = self._turns[i]
+            attitude = s["euler"] if self.frame == "world" else _euler(turn @ s["rot"] @ turn.T)
+            parts = [turn @ (self.goals[i] - s["pos"]), attitude, turn @ s["vel"],
+                     turn @ s["omega_body"]]
             others = [j for j in range(self.n) if j != i]
             others.sort(key=lambda j: float(np.linalg.norm(pos[j] - pos[i])))
             for k in range(self.neighbours):
                 if k < len(others):
                     j = others[k]
-                    parts += [pos[j] - pos[i], vel[j] - vel[i]]
+                    parts += [turn @ (pos[j] - pos[i]), turn @ (vel[j] - vel[i])]
                 else:
                     parts += [np.full(3, FAR), np.zeros(3)]
             order = np.argsort(surface[i]) if self.n_obstacles else []
             for k in range(self.nearest_obstacles):
                 if k < len(order):
                     m = int(order[k])
-                    parts += [self.obstacle_xy[m] - s["pos"][:2], [surface[i, m]]]
+                    parts += [turn[:2, :2] @ (self.obstacle_xy[m] - s["pos"][:2]),
+                              [surface[i, m]]]
                 else:
                     parts += [np.zeros(2), [FAR]]
             out.append(np.concatenate([np.asarray(x, dtype=np.float64).ravel() for x in parts]))
@@ -363,6 +403,7 @@ class SwarmEnv(gym.Env):
         if self.action_mode == "motors":
             return np.clip(np.asarray(action, dtype=np.float64).reshape(self.n, 4), -1.0, 1.0)
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.n, 3), -1.0, 1.0)
+        a = np.einsum("nji,nj->ni", self._turns, a)  # to world axes (turn⁻¹ = turnᵀ)
         return np.array([pid.command(self.reference_range * a_i, s["euler"], s["vel"],
                                      s["omega_body"])
                          for pid, a_i, s in zip(self._pids, a, self._states, strict=True)],

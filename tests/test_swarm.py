@@ -213,6 +213,8 @@ def test_one_to_eight_vehicles(n):
     ({"progress_weight": "-1"}, "progress_weight must be >= 0 and finite"),
     ({"min_obstacles": "5"}, r"min_obstacles must lie in \[0, obstacles = 4\]"),
     ({"min_obstacles": "-1"}, "min_obstacles must lie in"),
+    ({"frame": "body"}, "frame must be one of 'world', 'goal'"),
+    ({"frame": "goal"}, "frame='goal' turns the position references: it needs"),
 ])
 def test_bad_options_are_one_line(options, message):
     from safedrl.errors import UsageError
@@ -371,3 +373,54 @@ def test_a_fixed_count_draws_nothing_more_so_its_episodes_are_unchanged():
             np.testing.assert_allclose(env.unwrapped.obstacle_xy, before, atol=1e-9)
         finally:
             env.close()
+
+
+GOAL_FRAME = {"action_mode": "position", "frame": "goal"}
+
+
+def test_in_the_goal_frame_every_turn_of_the_layout_reads_the_same():
+    # Without obstacles the seeds differ only by the layout's turn: in the goal frame their
+    # first observations are equal, each vehicle's goal 2.4 m straight ahead; in the world
+    # frame they differ.
+    def first(frame, seed):
+        env = make_env("swarm", options={"action_mode": "position", "obstacles": "0",
+                                         "frame": frame})
+        try:
+            return env.reset(seed=seed)[0].reshape(3, -1)
+        finally:
+            env.close()
+
+    def canonical(obs):  # the two neighbours are equally near at the start: either order
+        blocks = [sorted(map(tuple, vehicle[12:24].reshape(2, 6).round(5))) for vehicle in obs]
+        return np.concatenate([obs[:, :12].ravel(), np.ravel(blocks), obs[:, 24:].ravel()])
+
+    goal = [first("goal", seed) for seed in range(4)]
+    for obs in goal[1:]:
+        np.testing.assert_allclose(canonical(obs), canonical(goal[0]), atol=1e-5)
+    np.testing.assert_allclose(goal[0][:, :3], [[2.4, 0.0, 0.0]] * 3, atol=1e-5)
+    world = [first("world", seed) for seed in range(2)]
+    assert np.abs(world[1] - world[0]).max() > 0.5
+
+
+def test_a_reference_ahead_in_the_goal_frame_flies_toward_the_goal():
+    env = make_env("swarm", options={**GOAL_FRAME, "obstacles": "0"})
+    try:
+        check_env(env.unwrapped, skip_render_check=True)
+        env.reset(seed=3)
+        world = env.unwrapped
+        before = world._goal_distances()
+        ahead = np.tile([1.0, 0.0, 0.0], 3)
+        for _ in range(45):
+            env.step(ahead)
+        assert (world._goal_distances() < before - 0.3).all()  # each toward its own goal
+    finally:
+        env.close()
+
+
+def test_the_rule_controller_flies_both_frames_alike():
+    # It reads only the observation's vectors and turns them all alike: the same flights.
+    for seed in (0, 4):
+        world, _, d_world = _fly(seed, "rule", {"action_mode": "position"})
+        goal, _, d_goal = _fly(seed, "rule", GOAL_FRAME)
+        assert goal == pytest.approx(world, rel=1e-4)
+        np.testing.assert_allclose(d_goal, d_world, atol=1e-3)
