@@ -19,10 +19,13 @@ time (Ctrl-C, SIGTERM, a lost machine) and start it again: nothing finished is r
     python benchmarks/survey_campaign.py --only arm --jobs 2       # one world's jobs
     python benchmarks/survey_campaign.py --stage report            # the tables so far
 
-The campaign folder (``--root``, default ``runs/survey_campaign``) keeps the runs; checkpoints
-and resume files are the only large files in it, and a finished, certified run no longer needs
-them (``--prune-checkpoints``), so the rest can be kept between machines. The report goes to
-``benchmarks/results/survey/``; docs/survey.md gives the numbers with the machine.
+The campaign folder (``--root``, default ``benchmarks/results/survey/campaign``) keeps the
+runs. It is part of the repository, so what one machine finished is there for the next one's
+report; its ``.gitignore`` leaves out the checkpoints and resume files (the only large files)
+and the claims. A finished run that comes without its checkpoint and is not certified yet is
+trained again; a certified one no longer needs it (``--prune-checkpoints`` deletes it). The
+report goes to ``benchmarks/results/survey/``; docs/survey.md gives the numbers with the
+machine.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ from run_claims import DEFAULT_HEARTBEAT_S, heartbeat, try_claim  # noqa: E402
 from safedrl.json_io import write_json  # noqa: E402
 
 RESULTS = Path("benchmarks/results/survey")
+CAMPAIGN = RESULTS / "campaign"  # committed, checkpoints apart (its .gitignore)
 SEEDS = (0, 1, 2)
 EPISODES = 100
 NORMALISED = ("normalize_obs=true", "normalize_reward=true")
@@ -226,6 +230,8 @@ def run_job(root: Path, job: Job, episodes: int, stop: _Either) -> tuple[str, bo
             return f"{job.name}: certification failed (exit {code}; {log})", False
         return f"{job.name}: certified, {minutes()}", True
     plan = job.plan
+    if finished(folder) and not (folder / "checkpoint.pt").is_file():
+        shutil.rmtree(folder)  # from another machine, before certification: nothing to certify
     if status(folder) not in TERMINAL:
         args = [plan.agent, job.world.train_env, "--steps", str(plan.steps), "--seed",
                 str(job.seed), "--envs", str(plan.envs), "--quiet", *_env_args(job.env_settings)]
@@ -312,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", help="comma-separated worlds or jobs (see --list)")
     parser.add_argument("--jobs", type=int, default=1, help="jobs at once in this process")
     parser.add_argument("--episodes", type=int, default=EPISODES)
-    parser.add_argument("--root", type=Path, default=Path("runs/survey_campaign"))
+    parser.add_argument("--root", type=Path, default=CAMPAIGN)
     parser.add_argument("--out", type=Path, default=RESULTS, help="where the report goes")
     parser.add_argument("--heartbeat", type=float, default=DEFAULT_HEARTBEAT_S,
                         help="seconds between a claim's touches (a claim untouched for three "

@@ -7,6 +7,8 @@ import signal
 import subprocess
 import sys
 import time
+
+import pytest
 from pathlib import Path
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -157,3 +159,38 @@ def test_an_ablation_job_trains_with_its_preset(tmp_path, monkeypatch):
     assert args[:2] == ["safeguard", "arm"] and args[args.index("--seed") + 1] == "1"
     assert args[args.index("--preset") + 1] == "shielded"
     assert survey_campaign.run_dir(tmp_path, job).parent.name == "safeguard-shielded"
+
+
+def test_a_finished_run_without_its_checkpoint_is_trained_again(tmp_path, monkeypatch):
+    # The campaign folder is committed without checkpoints: a run that finished on another
+    # machine before its certification has nothing to certify, so it is trained from the start.
+    calls = []
+
+    def fake_train(folder, args, log, stop):
+        calls.append((folder.exists(), args))
+        return 1, 0.0
+
+    monkeypatch.setattr(survey_campaign, "train_resumably", fake_train)
+    job = next(j for j in survey_campaign.jobs_of(survey_campaign.WORLDS)
+               if j.name == "drone-ppo-seed0")
+    folder = survey_campaign.run_dir(tmp_path, job)
+    folder.mkdir(parents=True)
+    (folder / "summary.json").write_text('{"status": "finished"}')
+    line, ok = survey_campaign.run_job(tmp_path, job, 3, None)
+    assert calls and calls[0][0] is False  # the old folder went before training started
+    assert not ok and "training stopped" in line
+
+
+def test_the_default_campaign_folder_keeps_runs_but_not_checkpoints():
+    import shutil
+
+    repo = Path(__file__).resolve().parents[1]
+    if shutil.which("git") is None or not (repo / ".git").exists():
+        pytest.skip("not a git checkout")
+    run = survey_campaign.CAMPAIGN / "drone" / "runs" / "ppo" / "seed0"
+    paths = [str(run / n) for n in ("summary.json", "certify.json", "metrics.csv",
+                                    "checkpoint.pt", "resume.pt")]
+    paths.append(str(survey_campaign.CAMPAIGN / "claims" / "drone-ppo-seed0.claim"))
+    ignored = subprocess.run(["git", "check-ignore", "--no-index", *paths], cwd=repo,
+                             capture_output=True, text=True).stdout.split()
+    assert ignored == paths[3:]
