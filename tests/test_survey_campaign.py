@@ -189,8 +189,10 @@ def test_the_default_campaign_folder_keeps_runs_but_not_checkpoints():
         pytest.skip("not a git checkout")
     run = survey_campaign.CAMPAIGN / "drone" / "runs" / "ppo" / "seed0"
     paths = [str(run / n) for n in ("summary.json", "certify.json", "metrics.csv",
-                                    "checkpoint.pt", "resume.pt")]
+                                    "learning_curve.png", "certification/compare.md",
+                                    "checkpoint.pt", "resume.pt", "tb/events",
+                                    "certification/compare.png")]
     paths.append(str(survey_campaign.CAMPAIGN / "claims" / "drone-ppo-seed0.claim"))
     ignored = subprocess.run(["git", "check-ignore", "--no-index", *paths], cwd=repo,
                              capture_output=True, text=True).stdout.split()
-    assert ignored == paths[3:]
+    assert ignored == paths[5:]
