@@ -154,8 +154,8 @@ def evaluate_fixed(token: str, decider: Decider, env: gym.Env, episodes: int, se
                        {"status": "finished", "wall_s": time.perf_counter() - start})
 
 
-def _quiet_exit(signum, frame) -> None:
-    os._exit(130)
+def _quiet_exit(signum: int, frame: object) -> None:
+    os._exit(130)  # no exit handlers: a half-finished torch import must not run its own
 
 
 def _worker_init(parent: int) -> None:
