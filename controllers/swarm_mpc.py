@@ -36,9 +36,12 @@ vehicle's goal and the obstacles' axes (``env.goals``, ``env.obstacle_xy``), fix
 episode. The vehicles' states come from the observation (position = goal − goal error).
 
 Fallbacks are per vehicle: a vehicle whose solve fails (or runs past its share of the decision
-period, ``time_limit`` / N by default) plays the next input of its last good plan while it
-lasts, then the rule controller's command for it (:mod:`controllers.swarm_rule`). The
-diagnostics count per vehicle solve: ``mpc_solves`` is N per decision.
+period, ``time_limit`` / N by default) plays the next input of its last good plan for at most
+``plan_periods`` periods, then the rule controller's command for it
+(:mod:`controllers.swarm_rule`). Its next solve starts from its last good solution, not from a
+hover guess: one real-time iteration from hover gave bang-bang plans that, played open loop,
+tipped the vehicle past its tilt limit. The diagnostics count per vehicle solve:
+``mpc_solves`` is N per decision.
 """
 
 from __future__ import annotations
@@ -96,10 +99,16 @@ class SwarmMPCController(MultipleShootingMPC):
         q_rate: float = 0.1
         r_effort: float = 0.1
         q_slack: float = 1e4  # per m⁴ of squared-distance shortfall
+        # Periods a vehicle whose solve failed plays its last good plan open loop before the
+        # rule controller's feedback takes over. At N = 8 with 50 % and 80 % of solves
+        # discarded (6 episodes each, 60 decisions), the whole plan (14) and a hover start
+        # after each failure crashed 6 of 12 episodes; the last good start, 1; that and 2
+        # periods, none (measured).
+        plan_periods: int = 2
 
         def __post_init__(self) -> None:
             super().__post_init__()
-            check_positive_int(self, "rk4_steps")
+            check_positive_int(self, "rk4_steps", "plan_periods")
             check_positive(self, "carrot", "r_effort", "q_slack")
             check_nonnegative(self, "separation_margin", "clearance_margin", "tilt_margin",
                               "altitude_margin", "geofence_margin", "q_position",
@@ -263,9 +272,8 @@ class SwarmMPCController(MultipleShootingMPC):
             kind = "timeout" if status in TIMEOUT_STATUSES else "failed"
             self._vehicle_failures[kind] += 1
             self.last_failure = status
-            self._warm[i] = None
             plan = self._plans[i]
-            if plan is not None and self._ages[i] + 1 < h:
+            if plan is not None and self._ages[i] + 1 < min(h, self.options.plan_periods + 1):
                 self._ages[i] += 1
                 self._vehicle_fallbacks["plan"] += 1
                 rest = plan[self._ages[i]:]

@@ -54,12 +54,51 @@ def test_it_swaps_the_vehicles_outside_the_danger_set(swarm):
 
 @pytest.mark.parametrize("n", [1, 8])
 def test_it_plans_for_one_to_eight_vehicles(n):
+    # No wall-clock limit: at N = 8 a vehicle's default share of the period is 4.2 ms, and a
+    # loaded machine runs some solves past it (the suite's two workers did), so which solves
+    # count would depend on the machine and its load. Timeouts are tested below on a seeded
+    # pattern instead.
     env = make_env("swarm", options={"n_drones": str(n)})
     try:
-        mpc = make_controller("mpc", ENV_ID, env)
+        mpc = make_controller("mpc", ENV_ID, env, {"time_limit": 60.0})
         total, danger, _ = _fly(env, mpc, seed=0, decisions=20)
         assert not danger and np.isfinite(total)
         assert mpc.diagnostics()["mpc_solves"] == 20 * n
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("pattern", [0, 1, 2])
+def test_eight_vehicles_stay_upright_when_most_solves_come_too_late(pattern):
+    # 80 % of the solves discarded as timeouts, on a seeded pattern: a loaded machine at the
+    # default time limit. Measured over patterns 0-5: the steepest tilt of any vehicle in 30
+    # decisions was 18.4-20.1 degrees (limit 28.6). Before vehicles kept their last good warm
+    # start and played at most plan_periods of a stale plan, pattern 2 tipped one to 52.
+    env = make_env("swarm", options={"n_drones": "8"})
+    try:
+        mpc = make_controller("mpc", ENV_ID, env, {"time_limit": 60.0})
+        solve, rng = mpc._solve, np.random.default_rng(pattern)
+
+        def mostly_late(warm, p):
+            sol, status = solve(warm, p)
+            return (None, "timeout") if rng.random() < 0.8 else (sol, status)
+
+        mpc._solve = mostly_late
+        obs, _ = env.reset(seed=0)
+        mpc.reset()
+        steepest, danger = 0.0, []
+        for _ in range(30):
+            obs, _, terminated, truncated, info = env.step(mpc.act(obs))
+            danger += info["danger"]
+            for state in env.unwrapped.states():
+                roll, pitch = state["euler"][:2]
+                steepest = max(steepest, float(np.degrees(np.arccos(np.cos(roll) * np.cos(pitch)))))
+            assert not (terminated or truncated)
+        assert steepest < 25.0
+        assert not [d for d in danger if d.startswith("tilt")]
+        d = mpc.diagnostics()
+        assert d["mpc_timeouts"] > 0.6 * d["mpc_solves"]
+        assert d["mpc_fallbacks_to_default"] > 0  # stale plans gave way to the rule
     finally:
         env.close()
 
@@ -86,13 +125,14 @@ def test_a_vehicle_whose_solve_fails_plays_its_plan_then_the_rule(swarm, monkeyp
     planned = mpc._plans[1].copy()
     first = mpc.act(obs)
     np.testing.assert_allclose(first[4:8], np.clip(planned[1], -1, 1), atol=1e-6)
-    horizon = mpc.horizon
-    for _ in range(horizon):  # the rest of the plan, then the rule controller
+    horizon, stale = mpc.horizon, mpc.options.plan_periods
+    assert 1 < stale < horizon - 1
+    for _ in range(horizon):  # plan_periods of the plan, then the rule controller
         obs, *_ = swarm.step(mpc.act(obs))
     d = mpc.diagnostics()
     assert d["mpc_failed_solves"] == horizon + 1
-    assert d["mpc_fallbacks_to_plan"] == horizon - 1
-    assert d["mpc_fallbacks_to_default"] == 2
+    assert d["mpc_fallbacks_to_plan"] == stale
+    assert d["mpc_fallbacks_to_default"] == horizon + 1 - stale
     assert d["mpc_fallbacks"] == horizon + 1
 
 
