@@ -29,10 +29,19 @@ CASES = {
 }
 
 
-def _curve(tmp_path, agent: str, seed: int, steps: int, every: int) -> list[dict]:
+def _curve(tmp_path, agent: str, seed: int, steps: int, every: int,
+           hold: int = 2) -> list[dict]:
+    """The evaluation curve, ended once ``hold`` evaluations in a row reach 195: what the
+    test asserts is shown by then, and the rest of the budget would only cost time."""
     spec = prepare_run(agent, "cartpole", steps, seed, out=tmp_path / f"{agent}{seed}",
                        eval_every=every, eval_episodes=10, progress=False, tensorboard=False)
-    return train(spec).metrics
+    run = {"at": 0}
+
+    def shown(row: dict) -> str | None:
+        run["at"] = run["at"] + 1 if row["return_mean"] >= 195.0 else 0
+        return "shown" if run["at"] >= hold else None
+
+    return train(spec, on_eval=shown).metrics
 
 
 def _steps_to_195(metrics: list[dict]) -> int | None:
@@ -54,7 +63,7 @@ def test_dqn_reaches_195_on_cartpole(tmp_path, seed):
     # DQN's greedy curve is the least stable of the four: on seeds 0–2 under two kernel paths
     # every run reached 500 at some evaluation within 30,000 steps, but only 3 of the 6 held
     # 195 at the next one (docs/reproducibility.md), so holding is not asserted here.
-    metrics = _curve(tmp_path, "dqn", seed, 30_000, 2_500)
+    metrics = _curve(tmp_path, "dqn", seed, 30_000, 2_500, hold=1)
     returns = [m["return_mean"] for m in metrics]
     assert max(returns) >= 195.0, f"dqn seed {seed} never reached 195: {returns}"
 
