@@ -273,7 +273,7 @@ class SwarmMPCController(MultipleShootingMPC):
             self._vehicle_failures[kind] += 1
             self.last_failure = status
             plan = self._plans[i]
-            if plan is not None and self._ages[i] + 1 < min(h, self.options.plan_periods + 1):
+            if plan is not None and self._ages[i] < min(h - 1, self.options.plan_periods):
                 self._ages[i] += 1
                 self._vehicle_fallbacks["plan"] += 1
                 rest = plan[self._ages[i]:]

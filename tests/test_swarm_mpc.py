@@ -4,6 +4,7 @@ import pytest
 from controllers import controller_class, make_controller
 from controllers.swarm_mpc import SwarmMPCController
 from envs import make_env
+from envs.drone import tilt
 from safedrl.errors import UsageError
 
 ENV_ID = "safedrl/Swarm-v0"
@@ -90,9 +91,7 @@ def test_eight_vehicles_stay_upright_when_most_solves_come_too_late(pattern):
         for _ in range(30):
             obs, _, terminated, truncated, info = env.step(mpc.act(obs))
             danger += info["danger"]
-            for state in env.unwrapped.states():
-                roll, pitch = state["euler"][:2]
-                steepest = max(steepest, float(np.degrees(np.arccos(np.cos(roll) * np.cos(pitch)))))
+            steepest = max(steepest, *(np.degrees(tilt(s)) for s in env.unwrapped.states()))
             assert not (terminated or truncated)
         assert steepest < 25.0
         assert not [d for d in danger if d.startswith("tilt")]
