@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from toy_envs import Ledge, train_on
+from toy_envs import Indifferent, Ledge, train_on
 
 from safedrl.agents.safeguard import Safeguard, SafeguardConfig
 from safedrl.agents.trace import TRACE, TRACEConfig, project_trust_region, vtrace
@@ -350,3 +350,24 @@ def test_traces_no_trust_region_preset_leaves_every_step_unprojected():
     k = torch.randn(256, 4) * 100.0
     assert torch.equal(project_trust_region(g, k, config.delta), g)
     assert not torch.equal(project_trust_region(g, k, 1.0), g)  # where δ binds, it projects
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_traces_box_policy_keeps_its_spread_where_the_action_does_not_matter(seed):
+    # Where the return does not depend on the action, an entropy bonus is the only steady force
+    # on a Gaussian's log std, and Adam moves it by about lr an update however small the bonus:
+    # with ACER's 0.01 TRACE's entropy rose from 2.8 to 15 on the arm (300k steps) and from 5.7
+    # to 27.7 on the drone (100k), actions far past their clipping bounds. The Box default has
+    # no bonus (PPO's and Safeguard's); the discrete default keeps ACER's.
+    spread = {}
+    for ent_coef in (None, "0.01"):
+        seed_everything(seed)
+        config = build_config("trace", {} if ent_coef is None else {"ent_coef": ent_coef}, None)
+        agent = TRACE(Indifferent.observation_space, Indifferent.action_space, config, seed=seed)
+        train_on(agent, Indifferent(), 3_000, seed=seed)
+        spread[ent_coef] = agent.policy.log_std.detach()
+    assert spread[None].abs().max() < 0.1
+    assert spread["0.01"].min() > 0.15
+    box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    assert TRACE(box, box, TRACEConfig()).ent_coef == 0.0
+    assert TRACE(box, gym.spaces.Discrete(3), TRACEConfig()).ent_coef == 0.01

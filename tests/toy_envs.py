@@ -121,3 +121,25 @@ class Targets(gym.Env):
         shares = -np.abs(np.clip(action, -1.0, 1.0) - self.targets).astype(np.float64)
         info = {"cost": 0.0, "danger": [], "margin": 1.0, "vehicle_rewards": shares}
         return self.targets.copy(), float(shares.sum()), True, False, info
+
+
+class Indifferent(gym.Env):
+    """A world whose return does not depend on the action: reward 0, no danger, 50 steps.
+
+    Where the action does not matter the reward's advantage is noise, which is what a Gaussian
+    policy meets past the bounds its actions are clipped to, and what a safe agent meets when
+    (A_r − λ A_c) / (1 + λ) is scaled down by a large multiplier."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    LENGTH = 50
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self.np_random.uniform(-1, 1, 3).astype(np.float32), {"cost": 0.0}
+
+    def step(self, action):
+        self.t += 1
+        obs = self.np_random.uniform(-1, 1, 3).astype(np.float32)
+        return obs, 0.0, False, self.t >= self.LENGTH, {"cost": 0.0}

@@ -40,7 +40,11 @@ trust region). The pieces, top to bottom:
 Defaults are the survey's: actor lr 1e-3, critic lr 1e-2, two hidden ReLU layers (64 units),
 replay 10,000, δ 0.1, γ 0.99, ε 0.05; ACER's replay ratio 4 and averaging rate 0.01. For Box
 actions δ defaults to 1.0 instead: at the survey's 0.1 the trust region held a Gaussian policy
-back (Pendulum-v1, 20,000 steps: −966 at δ 0.1, about −150 at δ 1.0; docs/agents.md).
+back (Pendulum-v1, 20,000 steps: −966 at δ 0.1, about −150 at δ 1.0; docs/agents.md). The
+entropy bonus is ACER's 0.01 for discrete actions and 0 for Box actions: a Gaussian's entropy
+has no ceiling, and past the action bounds or under a large multiplier (which scales the
+reward's advantage by 1 / (1 + λ) but not the bonus) nothing pushes back, so its log std grew
+without bound on the arm and the drone (docs/agents.md).
 
 Presets, the ablations (``--preset``; ``trace[NAME]`` in ``safedrl report``):
 
@@ -72,6 +76,8 @@ from safedrl.safety import DEFAULT_COST_LIMIT, Constraint, ViolationIndicator, t
 
 DISCRETE_DELTA = 0.1  # the survey's trust region
 BOX_DELTA = 1.0  # measured on Pendulum-v1 (the module's docstring)
+DISCRETE_ENT_COEF = 0.01  # ACER's
+BOX_ENT_COEF = 0.0  # PPO's and Safeguard's: a Gaussian's entropy has no ceiling (docstring)
 
 
 @dataclass(frozen=True)
@@ -94,7 +100,8 @@ class TRACEConfig:
     # discrete actions, BOX_DELTA for Box actions (the module's docstring).
     delta: float | None = None
     tau: float = 0.01  # averaging rate of the average policy
-    ent_coef: float = 0.01
+    # Entropy bonus; None: DISCRETE_ENT_COEF for discrete actions, BOX_ENT_COEF for Box.
+    ent_coef: float | None = None
     vf_coef: float = 0.5
     max_grad_norm: float = 10.0  # 0 disables clipping
     log_std_init: float = 0.0
@@ -134,7 +141,8 @@ class TRACEConfig:
         check(self.rho_bar > 0 and self.c_bar > 0, "rho_bar and c_bar must be positive")
         check(self.delta is None or self.delta > 0, f"delta must be positive, got {self.delta}")
         check(0.0 < self.tau <= 1.0, f"tau must lie in (0, 1], got {self.tau}")
-        check(self.ent_coef >= 0 and self.vf_coef >= 0, "coefficients must be >= 0")
+        check((self.ent_coef is None or self.ent_coef >= 0) and self.vf_coef >= 0,
+              "coefficients must be >= 0")
         check(self.max_grad_norm >= 0, "max_grad_norm must be >= 0")
         check(0.0 < self.epsilon < 1.0, f"epsilon must lie in (0, 1), got {self.epsilon}")
         check(min(self.pid_kp, self.pid_ki, self.pid_kd) >= 0, "PID gains must be >= 0")
@@ -297,6 +305,8 @@ class TRACE(Agent):
         # The trust region the config asks for, or the action space's default.
         self.delta = cfg.delta if cfg.delta is not None else (
             DISCRETE_DELTA if discrete else BOX_DELTA)
+        self.ent_coef = cfg.ent_coef if cfg.ent_coef is not None else (
+            DISCRETE_ENT_COEF if discrete else BOX_ENT_COEF)
         action_shape = () if discrete else tuple(action_space.shape)
         action_dtype = np.int64 if discrete else np.float32
         self.replay = _SegmentReplay(max(1, cfg.buffer_size // cfg.n_steps), cfg.n_steps,
@@ -458,7 +468,7 @@ class TRACE(Agent):
         # Policy: per-sample objective, its gradient in φ, projected onto the trust region.
         n = B * T
         entropy = d.entropy() if self.policy.discrete else d.entropy().sum(-1)
-        objective = advantage * log_pi + cfg.ent_coef * entropy
+        objective = advantage * log_pi + self.ent_coef * entropy
         g = torch.autograd.grad(objective.sum(), stats, retain_graph=True)
         with torch.no_grad():
             avg_dist = self.average_policy.dist(self.average_policy.statistics(flat_obs))
