@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from safedrl.app.report import survey_report
 from safedrl.cli import main
 from safedrl.safety import clopper_pearson_upper
 from safedrl.stats import iqm, median
@@ -455,3 +456,8 @@ def test_runs_with_other_env_options_are_another_column(tmp_path):
     make_run(tmp_path, "mod-b", seed=1, env="Suite-v0")
     envs = sorted({run.env for run in scan_runs(tmp_path).runs})
     assert envs == ["Suite-v0", "cartpole", "cartpole [danger_x=1.0]"]
+    # Only the third-party env is named as having no danger set of ours; a safedrl world with
+    # env options still has its own.
+    [note] = [n for n in survey_report(tmp_path, tmp_path / "report").report.notes
+              if "not one of safedrl's envs" in n]
+    assert note.startswith("Suite-v0:")

@@ -82,6 +82,14 @@ class Scan:
         return line
 
 
+OPTIONS_OPEN = " ["  # a column of a world with env options: "swarm [action_mode=position]"
+
+
+def world_of(column: str) -> str:
+    """The world a report column is of, its env options apart."""
+    return column.split(OPTIONS_OPEN, 1)[0]
+
+
 def _read_json(path: Path) -> Any:
     with open(path) as fh:
         return json.load(fh)
@@ -164,7 +172,8 @@ def scan_runs(root: str | Path, env_labels: Mapping[str, str] | None = None) -> 
             agent = f"{agent} ({constraint.label})"
         run_env = labels.get(run_env, run_env)
         if env_options:  # another setting of the world: a column of its own, never pooled
-            run_env += " [" + ", ".join(f"{k}={v}" for k, v in sorted(env_options.items())) + "]"
+            options = ", ".join(f"{k}={v}" for k, v in sorted(env_options.items()))
+            run_env += f"{OPTIONS_OPEN}{options}]"
         status = s.get("status")
         if status != "finished":
             why = str(status) if status else "without a status"
