@@ -10,8 +10,14 @@ from pathlib import Path
 from envs import OWN_IDS, alias_of
 from safedrl.errors import UsageError
 from safedrl.safety import DEFAULT_EPSILON
-from safedrl.survey import DEFAULT_RESAMPLES, SurveyReport, build_report, scan_runs, write_report
-from safedrl.survey.runs import world_of
+from safedrl.survey import (
+    DEFAULT_RESAMPLES,
+    SurveyReport,
+    build_report,
+    scan_runs,
+    world_of,
+    write_report,
+)
 from safedrl.training import check_epsilon, check_out_folder, check_seed
 
 MAX_BOOTSTRAP = 10**7  # resamples: more only takes longer, and their indices memory
@@ -53,7 +59,8 @@ def survey_report(runs_dir: str | Path, out: str | Path | None = None,
     check_out_folder(folder, "report folder", must_be_empty=False)  # it is rewritten
     columns = [labels.get(e, e) for e in envs] if envs else None
     report = build_report(scan, epsilon, bootstrap, seed, agents, columns)
-    foreign = [e for e in report.envs if world_of(e) not in set(labels.values())]
+    own = set(labels.values())
+    foreign = [e for e in report.envs if world_of(e) not in own]
     if foreign:  # a third-party env is wrapped with no danger set: 0 violations says nothing
         report.notes.append(f"{', '.join(foreign)}: not one of safedrl's envs; unless it reports "
                             "info['cost'] itself it has no danger set, and its Table 2 cells "

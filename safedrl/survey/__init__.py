@@ -29,7 +29,7 @@ from safedrl.survey.cells import (
     safety_cell,
 )
 from safedrl.survey.figures import plot_interactions, plot_safety
-from safedrl.survey.runs import Run, Scan, scan_runs
+from safedrl.survey.runs import Run, Scan, scan_runs, world_of
 from safedrl.survey.tables import (
     AVERAGE,
     TABLE1_FIELDS,
@@ -49,7 +49,7 @@ __all__ = [
     "ConvergenceCell", "Run", "SafetyCell", "Scan", "SurveyReport", "build_report",
     "convergence_cell", "convergence_text", "notes_markdown", "plot_interactions", "plot_safety",
     "safety_cell", "safety_text", "scan_runs", "table1_markdown", "table1_rows",
-    "table2_markdown", "table2_rows", "write_csv", "write_report",
+    "table2_markdown", "table2_rows", "world_of", "write_csv", "write_report",
 ]
 
 
