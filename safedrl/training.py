@@ -2,8 +2,9 @@
 
 A run writes to its folder (``runs/<env>/<agent>/<run-id>/`` by default):
 
-- ``config.json``: agent, env, seed, budget, the resolved agent config, and the CPU and kernel
-  paths it ran on (``safedrl.reproducible.kernel_record``);
+- ``config.json``: agent, env, seed, budget, the agent config (and, as ``resolved``, the fields
+  it leaves to the agent as the agent resolved them), and the CPU and kernel paths it ran on
+  (``safedrl.reproducible.kernel_record``);
 - ``metrics.csv``: one row per evaluation (step, return, cost, violations and bound, wall time);
 - ``episodes.csv``: one row per training episode (step, return, length, cost, violated);
 - ``diagnostics.csv``: the agent's own diagnostics (losses, KL, λ …) averaged over every
@@ -460,8 +461,6 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     resumed = _load_resume(spec) if spec.resume else None
     run_dir.mkdir(parents=True, exist_ok=True)
     config_dict = config_to_dict(spec.config)
-    if resumed is None:
-        _write_config(spec, config_dict)
 
     # The run's envs (one by default) step together; evaluation has an env of its own.
     env = make_vector_env(spec.make_recorded_env, spec.envs, spec.vector, spec.env_id,
@@ -470,6 +469,8 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     agent = AGENTS[spec.agent](env.single_observation_space, env.single_action_space,
                                spec.config, spec.seed, device=spec.device)
     agent.use_envs(spec.envs)
+    if resumed is None:  # after the agent: it resolves what the config leaves to it
+        _write_config(spec, config_dict, agent.resolved_settings())
     if spec.init is not None and resumed is None:  # a resume restores everything it needs
         agent.init_from(load_checkpoint(spec.init)["state"])
     env.single_action_space.seed(spec.seed)
@@ -710,7 +711,8 @@ def train(spec: RunSpec, on_eval: EvalHook | None = None) -> RunResult:
     return RunResult(spec, agent, status, step, metrics, summary)
 
 
-def _write_config(spec: RunSpec, config_dict: dict[str, Any]) -> None:
+def _write_config(spec: RunSpec, config_dict: dict[str, Any],
+                  resolved: dict[str, Any]) -> None:
     (spec.run_dir / "config.json").write_text(to_json({
         "agent": spec.agent, "env": spec.env, "env_id": spec.env_id,
         "env_options": spec.env_options, "env_imports": list(spec.env_imports),
@@ -720,6 +722,8 @@ def _write_config(spec: RunSpec, config_dict: dict[str, Any]) -> None:
         "eval_every": spec.eval_every,
         "eval_episodes": spec.eval_episodes, "eval_seed": EVAL_SEED,
         "reward_threshold": spec.threshold, "config": config_dict,
+        # The config's None fields as the agent resolved them (TRACE's delta by action space).
+        "resolved": resolved,
         # Where its networks started, when not from scratch (train --init).
         "init": spec.init_record,
         # Another CPU type can train the same seed to another policy: say which ran this.

@@ -11,6 +11,7 @@ from toy_envs import Indifferent, Ledge, train_on
 
 from safedrl.agents.safeguard import Safeguard, SafeguardConfig
 from safedrl.agents.trace import TRACE, TRACEConfig, project_trust_region, vtrace
+from safedrl.app import prepare_run, train
 from safedrl.buffers import compute_indicator_gae
 from safedrl.checkpoint import load_agent, save_checkpoint
 from safedrl.config import config_to_dict
@@ -371,3 +372,22 @@ def test_traces_box_policy_keeps_its_spread_where_the_action_does_not_matter(see
     box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
     assert TRACE(box, box, TRACEConfig()).ent_coef == 0.0
     assert TRACE(box, gym.spaces.Discrete(3), TRACEConfig()).ent_coef == 0.01
+
+
+@pytest.mark.parametrize(("env", "delta", "ent_coef"),
+                         [("cartpole", 0.1, 0.01), ("Pendulum-v1", 1.0, 0.0)])
+def test_traces_run_records_the_trust_region_and_bonus_it_resolved(tmp_path, env, delta,
+                                                                    ent_coef):
+    # The config leaves both to the action space (None); the run's config.json says what ran.
+    spec = prepare_run("trace", env, 200, 0, out=tmp_path / "run", eval_every=200,
+                       eval_episodes=1, progress=False, tensorboard=False)
+    train(spec)
+    record = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert record["config"]["delta"] is None and record["config"]["ent_coef"] is None
+    assert record["resolved"] == {"delta": delta, "ent_coef": ent_coef}
+    given = prepare_run("trace", env, 200, 0, out=tmp_path / "given", eval_every=200,
+                        eval_episodes=1, progress=False, tensorboard=False,
+                        overrides={"delta": "0.5"})
+    train(given)
+    record = json.loads((tmp_path / "given" / "config.json").read_text())
+    assert record["resolved"] == {"delta": 0.5, "ent_coef": ent_coef}

@@ -55,6 +55,11 @@ class Agent(ABC):
             return f"{cls.name} does not train from several envs yet: use --envs 1"
         return None
 
+    def resolved_settings(self) -> dict[str, Any]:
+        """The config's fields left to the agent (``None`` in the config) as it resolved them
+        for this run's spaces; ``config.json`` records them beside the config."""
+        return {}
+
     def use_envs(self, n: int) -> None:
         """Train from ``n`` envs stepped together. Every vector step the training loop calls
         ``act(obs_i, explore=True, env=i)`` for i = 0 … n−1, steps the envs, then

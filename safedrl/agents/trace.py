@@ -326,6 +326,9 @@ class TRACE(Agent):
     def _new_lane(self) -> _Lane:
         return _Lane(_SegmentReplay(1, *self._segment_shape))
 
+    def resolved_settings(self) -> dict[str, Any]:
+        return {"delta": self.delta, "ent_coef": self.ent_coef}
+
     def use_envs(self, n: int) -> None:
         super().use_envs(n)
         self.lanes = [self._new_lane() for _ in range(n)]
