@@ -64,10 +64,11 @@ import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
-from torch.distributions import Categorical, Normal, kl_divergence
+from torch.distributions import Categorical, Normal
 
 from safedrl.agents.base import Agent, obs_tensor
 from safedrl.config import check, check_network, check_policy_blocks
+from safedrl.divergence import policy_kl
 from safedrl.lagrange import MEASURED_LOG_KEYS, check_constraint, constraint_multiplier
 from safedrl.networks import mlp, polyak_update
 from safedrl.normalization import Normalizer, check_normalization
@@ -476,8 +477,7 @@ class TRACE(Agent):
         with torch.no_grad():
             avg_dist = self.average_policy.dist(self.average_policy.statistics(flat_obs))
         live = [s.detach().requires_grad_(True) for s in stats]
-        kl = kl_divergence(avg_dist, self.policy.dist(live))
-        kl = kl if self.policy.discrete else kl.sum(-1)
+        kl = policy_kl(avg_dist, self.policy.dist(live))
         k = torch.autograd.grad(kl.sum(), live)
         g_flat, k_flat = torch.cat(g, -1), torch.cat(k, -1)
         z = project_trust_region(g_flat, k_flat, self.delta)

@@ -45,10 +45,11 @@ import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
-from torch.distributions import Distribution, kl_divergence
+from torch.distributions import Distribution
 
 from safedrl.agents.ppo import PPO, check_rollout_config
 from safedrl.config import check
+from safedrl.divergence import policy_kl
 
 
 @dataclass(frozen=True)
@@ -227,8 +228,7 @@ class TRPO(PPO):
 
     def _kl(self, old: Distribution, new: Distribution) -> torch.Tensor:
         """Mean KL(π_old ‖ π_new) over the batch's states."""
-        kl = kl_divergence(old, new)
-        return (kl if self.net.discrete else kl.sum(-1)).mean()
+        return policy_kl(old, new).mean()
 
     def policy_step(self, obs: torch.Tensor, actions: torch.Tensor,
                     adv: torch.Tensor) -> dict[str, float]:
