@@ -158,6 +158,33 @@ def _has_loaded(pid: int, library: str) -> bool:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_ctrl_c_that_ends_a_seed_process_first_is_a_stop_not_a_crash(tmp_path):
+    """The terminal's Ctrl-C reaches the parent and its seed processes together; under load
+    a seed process can end of it (exit 130) before the parent heeds its own, and the pool
+    then reports itself broken. Sent to one seed process alone, that order is certain: the
+    run still ends with its one line and 130, without a BrokenProcessPool traceback."""
+    proc = subprocess.Popen(
+        [*CLI, "compare", "cartpole", "--deciders", "dqn", "--train-steps", "20000",
+         "--seeds", "2", "--workers", "2", "--episodes", "2", "--out", str(tmp_path / "c"),
+         "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True)
+    deadline = time.monotonic() + 120
+    children: list[int] = []
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        children = _spawned_children(proc.pid)
+        if len(children) == 2 and all(_has_loaded(c, "numpy") for c in children):
+            break
+        time.sleep(0.01)
+    assert len(children) == 2, children
+    os.kill(children[0], signal.SIGINT)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "BrokenProcessPool" not in err, err
+    assert "interrupted" in err, err
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 @pytest.mark.parametrize("stop", ["ctrl-c", "sigterm", "sigkill"])
 def test_a_stop_while_the_seed_processes_start_is_quiet(tmp_path, stop):
     """A stop that comes while compare's training processes still import torch: a Ctrl-C at

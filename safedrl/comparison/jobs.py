@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from multiprocessing import resource_tracker
 from typing import Any
@@ -158,6 +159,16 @@ def _quiet_exit(signum: int, frame: object) -> None:
     os._exit(130)  # no exit handlers: a half-finished torch import must not run its own
 
 
+def _stopped_by_sigint(pool: ProcessPoolExecutor) -> bool:
+    """Whether one of the broken pool's workers ended by its SIGINT exit (130): a Ctrl-C reached
+    it (the terminal's reaches the whole group, and a worker can die of it before this process
+    heeds its own), or its parent died. The pool then broke because of a stop, not an error."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    for proc in processes:
+        proc.join(timeout=10)  # the pool's manager terminates and joins the others
+    return any(proc.exitcode == 130 for proc in processes)
+
+
 def _worker_init(parent: int) -> None:
     """A training process of the pool, once its imports are done. It was spawned with SIGINT
     blocked (run_training), so that a Ctrl-C at the terminal while it still imported torch
@@ -237,7 +248,12 @@ def run_training(jobs: Sequence[TrainJob], workers: int = 1,
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in sorted(done, key=futures.__getitem__):
-                    results[futures[fut]] = outcome = fut.result()
+                    try:
+                        results[futures[fut]] = outcome = fut.result()
+                    except BrokenProcessPool:
+                        if _stopped_by_sigint(pool_):
+                            raise KeyboardInterrupt from None
+                        raise
                     if on_done is not None:
                         on_done(outcome, len(results), total)
         except KeyboardInterrupt:
