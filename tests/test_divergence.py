@@ -30,8 +30,8 @@ def test_it_is_torchs_wherever_torchs_is_finite():
     a, b = torch.randn(64, 5), torch.randn(64, 5)
     assert torch.allclose(policy_kl(Categorical(logits=a), Categorical(logits=b)),
                           kl_divergence(Categorical(logits=a), Categorical(logits=b)))
-    mu, nu, s, t = torch.randn(64, 3), torch.randn(64, 3), torch.rand(64, 3) + 0.1, \
-        torch.rand(64, 3) + 0.1
+    mu, nu = torch.randn(64, 3), torch.randn(64, 3)
+    s, t = torch.rand(64, 3) + 0.1, torch.rand(64, 3) + 0.1
     assert torch.allclose(policy_kl(Normal(mu, s), Normal(nu, t)),
                           kl_divergence(Normal(mu, s), Normal(nu, t)).sum(-1))
 
@@ -47,4 +47,3 @@ def test_traces_trust_region_reads_a_finite_kl_from_a_collapsed_policy():
     logs = drive(agent, ledge, 200, seed=0)
     assert logs and all(torch.isfinite(torch.tensor(row["kl_to_average"])) for row in logs)
     assert logs[0]["kl_to_average"] > 10.0  # far from its average (made before the bias)
-

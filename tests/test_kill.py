@@ -157,12 +157,11 @@ def _has_loaded(pid: int, library: str) -> bool:
         return False
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-def test_a_ctrl_c_that_ends_a_seed_process_first_is_a_stop_not_a_crash(tmp_path):
-    """The terminal's Ctrl-C reaches the parent and its seed processes together; under load
-    a seed process can end of it (exit 130) before the parent heeds its own, and the pool
-    then reports itself broken. Sent to one seed process alone, that order is certain: the
-    run still ends with its one line and 130, without a BrokenProcessPool traceback."""
+def _compare_with_seed_processes_importing(tmp_path: Path) -> tuple[subprocess.Popen,
+                                                                    list[int]]:
+    """A compare with two seed processes, returned once both are inside their imports (numpy
+    loaded, torch not yet done); it runs in its own process group, which a Ctrl-C then reaches
+    alone."""
     proc = subprocess.Popen(
         [*CLI, "compare", "cartpole", "--deciders", "dqn", "--train-steps", "20000",
          "--seeds", "2", "--workers", "2", "--episodes", "2", "--out", str(tmp_path / "c"),
@@ -177,6 +176,16 @@ def test_a_ctrl_c_that_ends_a_seed_process_first_is_a_stop_not_a_crash(tmp_path)
             break
         time.sleep(0.01)
     assert len(children) == 2, children
+    return proc, children
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_ctrl_c_that_ends_a_seed_process_first_is_a_stop_not_a_crash(tmp_path):
+    """The terminal's Ctrl-C reaches the parent and its seed processes together; under load
+    a seed process can end of it (exit 130) before the parent heeds its own, and the pool
+    then reports itself broken. Sent to one seed process alone, that order is certain: the
+    run still ends with its one line and 130, without a BrokenProcessPool traceback."""
+    proc, children = _compare_with_seed_processes_importing(tmp_path)
     os.kill(children[0], signal.SIGINT)
     out, err = proc.communicate(timeout=180)
     assert proc.returncode == 130, err
@@ -191,19 +200,7 @@ def test_a_stop_while_the_seed_processes_start_is_quiet(tmp_path, stop):
     the terminal reaches them too, a SIGTERM only the parent. Either way the run ends with its
     one line and 130, and no process prints a traceback from inside its imports. After a
     SIGKILL of the parent they end by themselves, once their imports are done."""
-    proc = subprocess.Popen(
-        [*CLI, "compare", "cartpole", "--deciders", "dqn", "--train-steps", "20000",
-         "--seeds", "2", "--workers", "2", "--episodes", "2", "--out", str(tmp_path / "c"),
-         "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        start_new_session=True)  # its own process group: the Ctrl-C reaches only it
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:  # until both are inside their imports: numpy is loaded
-        assert proc.poll() is None, proc.communicate()
-        children = _spawned_children(proc.pid)
-        if len(children) == 2 and all(_has_loaded(c, "numpy") for c in children):
-            break
-        time.sleep(0.01)
-    assert len(children) == 2, children
+    proc, children = _compare_with_seed_processes_importing(tmp_path)
     if stop == "ctrl-c":
         os.killpg(proc.pid, signal.SIGINT)
     else:

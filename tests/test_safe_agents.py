@@ -379,15 +379,12 @@ def test_traces_box_policy_keeps_its_spread_where_the_action_does_not_matter(see
 def test_traces_run_records_the_trust_region_and_bonus_it_resolved(tmp_path, env, delta,
                                                                     ent_coef):
     # The config leaves both to the action space (None); the run's config.json says what ran.
-    spec = prepare_run("trace", env, 200, 0, out=tmp_path / "run", eval_every=200,
-                       eval_episodes=1, progress=False, tensorboard=False)
-    train(spec)
-    record = json.loads((tmp_path / "run" / "config.json").read_text())
+    def recorded(name: str, overrides: dict | None = None) -> dict:
+        train(prepare_run("trace", env, 200, 0, overrides, out=tmp_path / name, eval_every=200,
+                          eval_episodes=1, progress=False, tensorboard=False))
+        return json.loads((tmp_path / name / "config.json").read_text())
+
+    record = recorded("run")
     assert record["config"]["delta"] is None and record["config"]["ent_coef"] is None
     assert record["resolved"] == {"delta": delta, "ent_coef": ent_coef}
-    given = prepare_run("trace", env, 200, 0, out=tmp_path / "given", eval_every=200,
-                        eval_episodes=1, progress=False, tensorboard=False,
-                        overrides={"delta": "0.5"})
-    train(given)
-    record = json.loads((tmp_path / "given" / "config.json").read_text())
-    assert record["resolved"] == {"delta": 0.5, "ent_coef": ent_coef}
+    assert recorded("given", {"delta": "0.5"})["resolved"] == {"delta": 0.5, "ent_coef": ent_coef}
